@@ -1,0 +1,27 @@
+"""Error type shared by every stage.
+
+Every problem caused by the user's input (a file, an option value) raises
+:class:`PlenoptrackError`. The command-line interface turns it into a one-line
+``error: ...`` message and exit code 2; library users can catch it.
+"""
+
+from __future__ import annotations
+
+from os import PathLike
+
+
+class PlenoptrackError(Exception):
+    """Bad input: an unreadable or inconsistent file, an impossible option value.
+
+    Parameters
+    ----------
+    message : str
+        What is wrong, in one line.
+    path : str or PathLike, optional
+        The file the problem is in; it is prefixed to the message.
+    """
+
+    def __init__(self, message: str, path: str | PathLike | None = None):
+        self.path = None if path is None else str(path)
+        self.reason = message
+        super().__init__(f"{self.path}: {message}" if self.path else message)

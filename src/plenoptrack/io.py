@@ -1,0 +1,178 @@
+"""Reading and validating images, and writing outputs atomically.
+
+Images are returned as 2-D ``float32`` arrays of raw counts, indexed ``[row, column]``
+(``y_px``, ``x_px``). Every reader error is a :class:`~plenoptrack.errors.PlenoptrackError`
+naming the file. Every writer writes to a temporary file in the destination folder and
+renames it into place, so a failure never leaves a half-written output behind and never
+destroys an existing file.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import tempfile
+import warnings
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from plenoptrack.errors import PlenoptrackError
+
+IMAGE_SUFFIXES = (".tif", ".tiff", ".png", ".bmp", ".jpg", ".jpeg", ".npy")
+
+
+def _to_mono(arr: np.ndarray, path: Path) -> np.ndarray:
+    """Convert an (H, W, C) colour array to grey, warning the user."""
+    if arr.ndim == 3 and arr.shape[-1] in (3, 4):
+        warnings.warn(
+            f"{path}: colour image ({arr.shape[-1]} channels) converted to grey "
+            "(Rec. 601 luma); plenoptic processing expects a monochrome sensor",
+            stacklevel=3,
+        )
+        rgb = arr[..., :3].astype(np.float32)
+        return rgb @ np.array([0.299, 0.587, 0.114], dtype=np.float32)
+    if arr.ndim == 3 and arr.shape[-1] == 2:  # grey + alpha
+        return arr[..., 0]
+    if arr.ndim == 3 and arr.shape[0] == 1:
+        return arr[0]
+    raise PlenoptrackError(
+        f"expected a single 2-D monochrome image, found an array of shape {arr.shape}", path
+    )
+
+
+def read_image(path: str | os.PathLike) -> np.ndarray:
+    """Read a monochrome image as raw counts.
+
+    Parameters
+    ----------
+    path : str or PathLike
+        TIFF (8/12/16/32-bit integer or float), PNG, BMP, JPEG or ``.npy`` file.
+
+    Returns
+    -------
+    image : ndarray of float32, shape (H, W)
+        Counts, indexed ``[y_px, x_px]`` (row, column). Colour images are converted
+        to grey with a warning.
+
+    Raises
+    ------
+    PlenoptrackError
+        If the file is missing, unreadable, truncated or corrupt, not 2-D, empty,
+        or holds NaN/Inf values.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise PlenoptrackError("no such file", path)
+    if path.is_dir():
+        raise PlenoptrackError("is a directory, expected an image file", path)
+    suffix = path.suffix.lower()
+    try:
+        if suffix in (".tif", ".tiff"):
+            import tifffile
+
+            arr = tifffile.imread(path)
+        elif suffix == ".npy":
+            arr = np.load(path, allow_pickle=False)
+        else:
+            from PIL import Image
+
+            with Image.open(path) as im:
+                im.load()
+                if im.mode in ("I;16", "I;16B", "I;16L", "I", "F", "L", "LA", "RGB", "RGBA"):
+                    arr = np.asarray(im)
+                else:
+                    arr = np.asarray(im.convert("RGB"))
+    except PlenoptrackError:
+        raise
+    except Exception as exc:  # tifffile/Pillow raise many types for corrupt data
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise PlenoptrackError(f"cannot read image (truncated or corrupt?): {msg}", path) from None
+    arr = np.asarray(arr)
+    if arr.dtype == bool:
+        arr = arr.astype(np.uint8)
+    if arr.dtype.kind not in "uif":
+        raise PlenoptrackError(f"unsupported pixel type {arr.dtype}", path)
+    if arr.ndim != 2:
+        arr = _to_mono(arr, path)
+    if arr.size == 0 or min(arr.shape) < 2:
+        raise PlenoptrackError(f"image is empty (shape {arr.shape})", path)
+    out = arr.astype(np.float32, copy=False)
+    if arr.dtype.kind == "f" and not np.isfinite(out).all():
+        n_bad = int((~np.isfinite(out)).sum())
+        raise PlenoptrackError(f"image holds {n_bad} NaN/Inf pixel values", path)
+    return np.ascontiguousarray(out)
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary path beside ``path``; rename it onto ``path`` on success.
+
+    On any exception the temporary file is removed and ``path`` is untouched.
+    """
+    path = Path(path)
+    parent = path.parent if str(path.parent) else Path(".")
+    if not parent.exists():
+        raise PlenoptrackError("output folder does not exist", parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".part" + path.suffix, dir=parent)
+    os.close(fd)
+    tmp_path = Path(tmp)
+    try:
+        yield tmp_path
+        os.replace(tmp_path, path)
+    finally:
+        if tmp_path.exists():
+            tmp_path.unlink()
+
+
+def write_tiff(path: str | os.PathLike, data: np.ndarray, **kwargs: Any) -> None:
+    """Write an image (H, W) or a stack (N, H, W) as (multi-page) TIFF, atomically."""
+    import tifffile
+
+    with atomic_path(path) as tmp:
+        tifffile.imwrite(tmp, np.asarray(data), **kwargs)
+
+
+def write_json(path: str | os.PathLike, obj: Any) -> None:
+    """Write ``obj`` as indented JSON, atomically. NaN is refused (not valid JSON)."""
+    text = json.dumps(obj, indent=2, allow_nan=False)
+    with atomic_path(path) as tmp:
+        tmp.write_text(text + "\n")
+
+
+def read_json(path: str | os.PathLike) -> Any:
+    """Read a JSON file; a missing or malformed file is a PlenoptrackError."""
+    path = Path(path)
+    if not path.exists():
+        raise PlenoptrackError("no such file", path)
+    try:
+        return json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise PlenoptrackError(f"not a valid JSON file: {exc}", path) from None
+
+
+def write_table(path: str | os.PathLike, table: pd.DataFrame) -> None:
+    """Write a table as CSV, or Parquet when the path ends in ``.parquet``, atomically."""
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        if path.suffix.lower() == ".parquet":
+            table.to_parquet(tmp, index=False)
+        else:
+            table.to_csv(tmp, index=False)
+
+
+def read_table(path: str | os.PathLike) -> pd.DataFrame:
+    """Read a CSV or Parquet table; errors name the file."""
+    path = Path(path)
+    if not path.exists():
+        raise PlenoptrackError("no such file", path)
+    try:
+        if path.suffix.lower() == ".parquet":
+            return pd.read_parquet(path)
+        return pd.read_csv(path)
+    except Exception as exc:
+        raise PlenoptrackError(f"cannot read table: {exc}", path) from None
