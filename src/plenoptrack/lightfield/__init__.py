@@ -1,0 +1,1 @@
+"""Light-field decoding, perspective views, refocusing (being written)."""
