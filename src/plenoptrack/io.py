@@ -133,8 +133,10 @@ def write_tiff(path: str | os.PathLike, data: np.ndarray, **kwargs: Any) -> None
     """Write an image (H, W) or a stack (N, H, W) as (multi-page) TIFF, atomically."""
     import tifffile
 
+    data = np.asarray(data)
+    kwargs.setdefault("photometric", "minisblack")
     with atomic_path(path) as tmp:
-        tifffile.imwrite(tmp, np.asarray(data), **kwargs)
+        tifffile.imwrite(tmp, data, **kwargs)
 
 
 def write_json(path: str | os.PathLike, obj: Any) -> None:

@@ -15,7 +15,9 @@ from plenoptrack.errors import PlenoptrackError
 
 def theory(
     camera: Annotated[Path | None, typer.Option("--camera", help="Camera TOML file.")] = None,
-    focal_length_mm: Annotated[float | None, typer.Option(help="Main-lens focal length, mm.")] = None,
+    focal_length_mm: Annotated[
+        float | None, typer.Option(help="Main-lens focal length, mm.")
+    ] = None,
     magnification: Annotated[
         float | None, typer.Option(help="Nominal magnification (negative).")
     ] = None,

@@ -153,14 +153,16 @@ class MicrolensGrid:
     def fractional_indices(self, points_px: np.ndarray) -> np.ndarray:
         """Approximate lattice coordinates ``(i, j)`` (float) of sensor points (N, 2).
 
-        Inverts the affine lattice and one fixed-point step of the polynomial correction.
+        Inverts the affine lattice, then the polynomial correction by fixed-point
+        iteration (it is a small, smooth displacement).
         """
         pts = np.asarray(points_px, dtype=float).reshape(-1, 2)
         inv = np.linalg.inv(self.basis_px)
         ij = (pts - self.origin_px) @ inv
         if np.any(self.distortion_px):
-            corr = self.model_px(ij) - self.lattice_px(ij)
-            ij = (pts - corr - self.origin_px) @ inv
+            for _ in range(4):
+                corr = self.model_px(ij) - self.lattice_px(ij)
+                ij = (pts - corr - self.origin_px) @ inv
         return ij
 
     # ------------------------------------------------------------ millimetres
