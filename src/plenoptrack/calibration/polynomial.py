@@ -1,0 +1,178 @@
+"""Multivariate polynomials on normalised coordinates: the algebra behind VDW and DLFC.
+
+A :class:`Polynomial` maps ``n_in`` input coordinates to ``n_out`` outputs with every
+monomial of total degree ``<= order`` (seed Eq. 9 is the 5-input, order-3 case: 56
+terms; Eq. 6 the 3-input order-3 case: 20 terms). Inputs are normalised to about
+[-1, 1] (centre and half-range of the training data) before the monomials are formed,
+which keeps the least-squares system well conditioned; the condition number of the
+normalised design matrix is reported.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from plenoptrack.errors import PlenoptrackError
+
+
+def exponents(n_in: int, order: int) -> np.ndarray:
+    """Exponent table (n_terms, n_in) of all monomials of total degree <= ``order``.
+
+    Ordered by degree, then lexicographically (constant term first).
+    """
+    if not 1 <= order <= 6:
+        raise PlenoptrackError(f"polynomial order must be between 1 and 6, got {order}")
+    rows = []
+    for deg in range(order + 1):
+        for combo in itertools.combinations_with_replacement(range(n_in), deg):
+            e = np.zeros(n_in, dtype=np.int64)
+            for k in combo:
+                e[k] += 1
+            rows.append(e)
+    return np.array(rows)
+
+
+def _powers(q: np.ndarray, order: int) -> np.ndarray:
+    """q (N, n_in) -> powers (order+1, N, n_in) with powers[p] = q**p."""
+    out = np.empty((order + 1, *q.shape))
+    out[0] = 1.0
+    for p in range(1, order + 1):
+        out[p] = out[p - 1] * q
+    return out
+
+
+@dataclass
+class Polynomial:
+    """Least-squares polynomial map ``R^n_in -> R^n_out`` on normalised coordinates.
+
+    Attributes
+    ----------
+    order : int
+    exps : ndarray of int, shape (n_terms, n_in)
+    in_centre, in_scale : ndarray, shape (n_in,)
+        Inputs are normalised as ``(x - in_centre) / in_scale``.
+    coef : ndarray, shape (n_terms, n_out)
+        Coefficients acting on the monomials of the normalised inputs; outputs are
+        in the original (physical) units.
+    condition_number : float
+        Of the normalised design matrix of the fit.
+    rms : ndarray, shape (n_out,)
+        Root-mean-square fit residual of each output, physical units.
+    """
+
+    order: int
+    exps: np.ndarray
+    in_centre: np.ndarray
+    in_scale: np.ndarray
+    coef: np.ndarray
+    condition_number: float = float("nan")
+    rms: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    @property
+    def n_in(self) -> int:
+        return self.exps.shape[1]
+
+    @property
+    def n_terms(self) -> int:
+        return self.exps.shape[0]
+
+    def normalise(self, x: np.ndarray) -> np.ndarray:
+        return (np.asarray(x, dtype=float) - self.in_centre) / self.in_scale
+
+    def design(self, x: np.ndarray) -> np.ndarray:
+        """Monomials of the normalised inputs, (N, n_terms)."""
+        q = self.normalise(np.atleast_2d(x))
+        pw = _powers(q, self.order)
+        out = np.ones((q.shape[0], self.n_terms))
+        for k in range(self.n_in):
+            out *= pw[self.exps[:, k], :, k].T
+        return out
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        """Evaluate at inputs (N, n_in) -> (N, n_out)."""
+        return self.design(x) @ self.coef
+
+    def jacobian(self, x: np.ndarray, wrt: list[int] | None = None) -> np.ndarray:
+        """Analytic derivatives d out / d in, shape (N, n_out, len(wrt)), physical units."""
+        q = self.normalise(np.atleast_2d(x))
+        wrt = list(range(self.n_in)) if wrt is None else list(wrt)
+        pw = _powers(q, self.order)
+        n = q.shape[0]
+        jac = np.empty((n, self.coef.shape[1], len(wrt)))
+        for c, k in enumerate(wrt):
+            e = self.exps[:, k]
+            d = np.ones((n, self.n_terms)) * e  # derivative factor
+            for m in range(self.n_in):
+                em = self.exps[:, m] - (m == k)
+                d *= pw[np.maximum(em, 0), :, m].T
+            jac[:, :, c] = (d @ self.coef) / self.in_scale[k]
+        return jac
+
+    @classmethod
+    def fit(cls, x: np.ndarray, y: np.ndarray, order: int, *, what: str = "mapping",
+            weights: np.ndarray | None = None) -> Polynomial:
+        """Least-squares fit of ``y (N, n_out)`` on ``x (N, n_in)``.
+
+        Raises a clear error when there are fewer observations than terms or the
+        normalised system is rank deficient (e.g. too few distinct planes).
+        """
+        x = np.asarray(x, dtype=float)
+        y = np.asarray(y, dtype=float)
+        if y.ndim == 1:
+            y = y[:, None]
+        exps = exponents(x.shape[1], order)
+        if len(x) < len(exps):
+            raise PlenoptrackError(
+                f"{what}: {len(x)} observations cannot determine the {len(exps)} terms of an "
+                f"order-{order} polynomial"
+            )
+        lo, hi = x.min(axis=0), x.max(axis=0)
+        centre = 0.5 * (lo + hi)
+        scale = 0.5 * (hi - lo)
+        scale[scale == 0] = 1.0
+        poly = cls(order, exps, centre, scale, np.zeros((len(exps), y.shape[1])))
+        a = poly.design(x)
+        if weights is not None:
+            w = np.sqrt(np.asarray(weights, dtype=float))[:, None]
+            a_w, y_w = a * w, y * w
+        else:
+            a_w, y_w = a, y
+        coef, _, rank, sv = np.linalg.lstsq(a_w, y_w, rcond=None)
+        if rank < len(exps):
+            raise PlenoptrackError(
+                f"{what}: the least-squares system is rank deficient (rank {rank} of "
+                f"{len(exps)} terms); the observations do not span the volume for an "
+                f"order-{order} polynomial (more planes or a lower order are needed)"
+            )
+        poly.coef = coef
+        poly.condition_number = float(sv[0] / sv[-1])
+        poly.rms = np.sqrt(np.mean((a @ coef - y) ** 2, axis=0))
+        return poly
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "order": self.order,
+            "exponents": self.exps.tolist(),
+            "in_centre": self.in_centre.tolist(),
+            "in_scale": self.in_scale.tolist(),
+            "coef": self.coef.tolist(),
+            "condition_number": self.condition_number,
+            "rms": np.asarray(self.rms).tolist(),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Polynomial:
+        exps = np.asarray(d["exponents"], dtype=np.int64)
+        order = int(d["order"])
+        if exps.ndim != 2 or not np.array_equal(exps, exponents(exps.shape[1], order)):
+            raise PlenoptrackError("polynomial exponent table does not match its order")
+        coef = np.asarray(d["coef"], dtype=float)
+        if coef.ndim != 2 or coef.shape[0] != len(exps):
+            raise PlenoptrackError("polynomial coefficient table has the wrong shape")
+        return cls(order, exps, np.asarray(d["in_centre"], float), np.asarray(d["in_scale"], float),
+                   coef, float(d.get("condition_number", float("nan"))),
+                   np.asarray(d.get("rms", []), float))
