@@ -73,9 +73,17 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     suffix = path.suffix.lower()
     try:
         if suffix in (".tif", ".tiff"):
+            import logging
+
             import tifffile
 
-            arr = tifffile.imread(path)
+            log = logging.getLogger("tifffile")
+            level = log.level
+            log.setLevel(logging.CRITICAL)  # corrupt files: our one-line error says it
+            try:
+                arr = tifffile.imread(path)
+            finally:
+                log.setLevel(level)
         elif suffix == ".npy":
             arr = np.load(path, allow_pickle=False)
         else:
@@ -93,6 +101,8 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
         msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise PlenoptrackError(f"cannot read image (truncated or corrupt?): {msg}", path) from None
     arr = np.asarray(arr)
+    if arr.size == 0:
+        raise PlenoptrackError("cannot read image (truncated or corrupt?): no pixel data", path)
     if arr.dtype == bool:
         arr = arr.astype(np.uint8)
     if arr.dtype.kind not in "uif":

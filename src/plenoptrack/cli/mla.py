@@ -1,5 +1,95 @@
-"""CLI verbs (being written)."""
+"""``plenoptrack mla``: microlens-grid calibration from a white image, and export.
+
+Pixel coordinates: ``x_px`` = column, ``y_px`` = row, centre of the top-left pixel at (0, 0).
+"""
+
+from __future__ import annotations
+
+from enum import StrEnum
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from plenoptrack.cli.common import check_output, load_camera
+from plenoptrack.errors import PlenoptrackError
+from plenoptrack.io import read_image
+from plenoptrack.mla.calibrate import calibrate_white
+from plenoptrack.mla.grid import MicrolensGrid
+
+mla_app = typer.Typer(
+    name="mla",
+    help="Microlens grid: calibrate it from a white image, export its centres.",
+    no_args_is_help=True,
+    add_completion=False,
+)
 
 
-def register(app):
-    pass
+class LayoutChoice(StrEnum):
+    auto = "auto"
+    hexagonal = "hexagonal"
+    rectangular = "rectangular"
+
+
+@mla_app.command("calibrate")
+def calibrate(
+    white: Annotated[Path, typer.Argument(help="White (flat-field) image.")],
+    output: Annotated[Path, typer.Option("--output", "-o", help="Output MLA JSON file.")],
+    dark: Annotated[
+        Path | None, typer.Option("--dark", help="Dark frame subtracted from the white image.")
+    ] = None,
+    camera: Annotated[
+        Path | None, typer.Option("--camera", help="Camera TOML file (stored in the grid).")
+    ] = None,
+    layout: Annotated[
+        LayoutChoice, typer.Option("--layout", help="Microlens layout; auto detects it.")
+    ] = LayoutChoice.auto,
+) -> None:
+    """Find the micro-image lattice of a white image and write it as MLA JSON.
+
+    Layout, pitch, rotation and offset are detected automatically; every micro-image
+    fully on the sensor inside the lit array area is kept.
+    """
+    check_output(output)
+    cam = load_camera(camera)
+    img = read_image(white)
+    dk = None
+    if dark is not None:
+        dk = read_image(dark)
+        if dk.shape != img.shape:
+            raise PlenoptrackError(
+                f"dark frame is {dk.shape[1]}x{dk.shape[0]} px but the white image "
+                f"{white} is {img.shape[1]}x{img.shape[0]} px", dark)
+    grid = calibrate_white(img, dark=dk, camera=cam, layout=layout.value, source=white)
+    if dark is not None:
+        grid.meta["dark"] = str(dark)
+    grid.save(output)
+    m = grid.meta
+    typer.echo(
+        f"{grid.layout} microlens grid: pitch {grid.pitch_px:.4f} px, rotation "
+        f"{grid.rotation_deg:.4f} deg, {grid.n_lenses} lenses "
+        f"({m['n_rejected']} rejected as outliers, {m['n_dim']} dim), residual RMS "
+        f"{m['residual_rms_px']:.4f} px"
+        + (", polynomial correction" if m["polynomial_correction"] else "")
+    )
+    if "predicted_pitch_px" in m:
+        typer.echo(f"camera predicts a micro-image pitch of {m['predicted_pitch_px']:.4f} px "
+                   f"({100 * m['pitch_deviation']:+.2f} %)")
+    typer.echo(f"wrote {output}")
+
+
+@mla_app.command("export")
+def export(
+    mla: Annotated[Path, typer.Argument(help="MLA JSON file.")],
+    output: Annotated[Path, typer.Option("--output", "-o", help="Output CSV (or .parquet).")],
+) -> None:
+    """Write the micro-image centres: columns ``x_px,y_px`` (model centres) first, then
+    ``i,j,measured_x_px,measured_y_px,brightness``."""
+    check_output(output)
+    grid = MicrolensGrid.load(mla)
+    grid.export_csv(output)
+    typer.echo(f"wrote {grid.n_lenses} centres to {output}")
+
+
+def register(app: typer.Typer) -> None:
+    app.add_typer(mla_app, name="mla")
