@@ -1,0 +1,332 @@
+"""Decoding a raw plenoptic frame into light-field samples.
+
+A *view* is a fixed pixel offset ``(du_px, dv_px)`` (sensor pixels, ``du`` along the
+columns / ``+x_px``, ``dv`` along the rows / ``+y_px``) from every micro-image centre.
+Decoding samples the raw frame at ``grid.centres_px + (du, dv)`` for every lens of a
+:class:`~plenoptrack.mla.MicrolensGrid` with sub-pixel bilinear interpolation (relative
+to each model centre, not on integer windows), giving the exact, native samples
+``samples[view, lens]``.
+
+Light-field coordinates (``docs/conventions.md``): the view at offset ``(du, dv)`` sees
+the aperture point ``(u, v) = -(du, dv) * p_p * l_i / f_mu`` (mm, main-lens aperture
+plane, physical camera frame); lens ``k`` sits at ``(s, t) = grid.lens_positions_mm()[k]``
+(mm, microlens plane). Both need the camera; without it images can still be decoded,
+and asking for millimetres raises the grid's clear error.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numba import njit, prange
+
+from plenoptrack.camera import Camera
+from plenoptrack.errors import PlenoptrackError
+from plenoptrack.mla.grid import MicrolensGrid
+
+DEFAULT_SAMPLES1D = 11
+DEFAULT_WHITE_THRESHOLD = 0.1
+
+
+def view_offsets(samples1d: int = DEFAULT_SAMPLES1D) -> np.ndarray:
+    """Integer view offsets inside the circular aperture of diameter ``samples1d``.
+
+    Parameters
+    ----------
+    samples1d : int
+        Diameter of the aperture region in sensor pixels (seed Table 10 ``samples1D``,
+        default 11). A view ``(du, dv)`` is included when ``du**2 + dv**2 <
+        (samples1d / 2)**2``; 11 gives the seed's 97 views.
+
+    Returns
+    -------
+    offsets : ndarray of float, shape (n_views, 2)
+        ``(du_px, dv_px)`` sensor-pixel offsets from the micro-image centres, ordered
+        by ``dv`` (rows) first and then ``du`` (columns), both ascending.
+    """
+    if isinstance(samples1d, bool) or int(samples1d) != samples1d or samples1d < 1:
+        raise PlenoptrackError(f"samples1d must be a positive integer, got {samples1d!r}")
+    n = int(samples1d)
+    r2 = (n / 2.0) ** 2
+    h = n // 2 + 1
+    out = [(du, dv) for dv in range(-h, h + 1) for du in range(-h, h + 1)
+           if du * du + dv * dv < r2]
+    return np.asarray(out, dtype=float).reshape(-1, 2)
+
+
+@njit(parallel=True, cache=True)
+def _sample_bilinear(img, cx, cy, du, dv, out):  # pragma: no cover - numba
+    """out[m, k] = bilinear img at (cx[k] + du[m], cy[k] + dv[m]); NaN off the sensor."""
+    h, w = img.shape
+    n_l = cx.shape[0]
+    n_v = du.shape[0]
+    for k in prange(n_l):
+        for m in range(n_v):
+            x = cx[k] + du[m]
+            y = cy[k] + dv[m]
+            if not (x >= 0.0 and x <= w - 1.0 and y >= 0.0 and y <= h - 1.0):
+                out[m, k] = np.nan
+                continue
+            x0 = min(int(x), w - 2)
+            y0 = min(int(y), h - 2)
+            fx = x - x0
+            fy = y - y0
+            top = (1.0 - fx) * img[y0, x0] + fx * img[y0, x0 + 1]
+            bot = (1.0 - fx) * img[y0 + 1, x0] + fx * img[y0 + 1, x0 + 1]
+            out[m, k] = (1.0 - fy) * top + fy * bot
+
+
+def sample_image(image: np.ndarray, centres_px: np.ndarray,
+                 offsets_px: np.ndarray) -> np.ndarray:
+    """Bilinear samples of ``image`` at ``centres_px + offsets_px`` for every pair.
+
+    Parameters
+    ----------
+    image : ndarray, shape (H, W)
+        Sensor image indexed ``[y_px, x_px]``.
+    centres_px : ndarray, shape (n_lenses, 2)
+        ``(x_px, y_px)`` micro-image centres.
+    offsets_px : ndarray, shape (n_views, 2)
+        ``(du_px, dv_px)`` offsets (any real values).
+
+    Returns
+    -------
+    samples : ndarray of float32, shape (n_views, n_lenses)
+        NaN where the sample point falls off the sensor.
+    """
+    img = np.ascontiguousarray(image, dtype=np.float32)
+    c = np.asarray(centres_px, dtype=np.float64).reshape(-1, 2)
+    o = np.asarray(offsets_px, dtype=np.float64).reshape(-1, 2)
+    out = np.empty((len(o), len(c)), dtype=np.float32)
+    if len(o) and len(c):
+        _sample_bilinear(img, np.ascontiguousarray(c[:, 0]), np.ascontiguousarray(c[:, 1]),
+                         np.ascontiguousarray(o[:, 0]), np.ascontiguousarray(o[:, 1]), out)
+    return out
+
+
+@dataclass
+class LightField:
+    """Native light-field samples of one raw frame.
+
+    Attributes
+    ----------
+    samples : ndarray of float32, shape (n_views, n_lenses)
+        ``samples[m, k]``: the (dark-subtracted, white-normalised when a white image was
+        given) raw frame at ``grid.centres_px[k] + offsets_px[m]``. NaN marks invalid
+        samples (off the sensor, or the white image too dim there: vignetted aperture
+        corners, dead lenses).
+    offsets_px : ndarray of float, shape (n_views, 2)
+        ``(du_px, dv_px)`` of each view: sensor-pixel offset from the micro-image centres
+        (``du`` along columns ``+x_px``, ``dv`` along rows ``+y_px``).
+    grid : MicrolensGrid
+        The grid the frame was decoded with.
+    camera : Camera or None
+        The rig (given explicitly or carried by the grid); needed for millimetres.
+    normalised : bool
+        True when the samples were divided by a decoded white image (values ~1 for a
+        uniformly lit scene).
+    meta : dict
+        Provenance (source files, white threshold).
+    """
+
+    samples: np.ndarray
+    offsets_px: np.ndarray
+    grid: MicrolensGrid
+    camera: Camera | None = None
+    normalised: bool = False
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def n_views(self) -> int:
+        return int(self.samples.shape[0])
+
+    @property
+    def n_lenses(self) -> int:
+        return int(self.samples.shape[1])
+
+    @property
+    def valid(self) -> np.ndarray:
+        """Boolean mask ``(n_views, n_lenses)`` of usable samples (not NaN)."""
+        return np.isfinite(self.samples)
+
+    def require_camera(self) -> Camera:
+        """The camera, or the grid's clear error when there is none."""
+        if self.camera is not None:
+            return self.camera
+        return self.grid.require_camera()
+
+    @property
+    def uv_mm(self) -> np.ndarray:
+        """``(u, v)`` of each view on the main-lens aperture plane, mm, shape (n_views, 2).
+
+        ``(u, v) = -(du_px, dv_px) * p_p * l_i / f_mu`` (the micro-image is an inverted
+        image of the aperture).
+        """
+        cam = self.require_camera()
+        return -self.offsets_px * cam.uv_per_pixel_mm
+
+    @property
+    def st_mm(self) -> np.ndarray:
+        """``(s, t)`` of each lens on the microlens plane, mm, shape (n_lenses, 2)."""
+        return _grid_with_camera(self.grid, self.camera).lens_positions_mm()
+
+    def view_index(self, du_px: float, dv_px: float) -> int:
+        """Index of the view at offset ``(du_px, dv_px)`` (exact match within 1e-6 px)."""
+        d = np.abs(self.offsets_px - np.array([du_px, dv_px], dtype=float)).max(axis=1)
+        hit = np.flatnonzero(d < 1e-6)
+        if not len(hit):
+            raise PlenoptrackError(f"no view at pixel offset ({du_px}, {dv_px})")
+        return int(hit[0])
+
+    def lattice_images(self) -> tuple[np.ndarray, np.ndarray]:
+        """Native samples arranged by lattice index, no interpolation.
+
+        Returns
+        -------
+        images : ndarray of float32, shape (n_views, n_j, n_i)
+            ``images[m, j - j_min, i - i_min]`` is the sample of view ``m`` of lens
+            ``(i, j)``; NaN where the lattice holds no lens. For a hexagonal grid this
+            image is sheared relative to the sensor (its axes are the lattice vectors).
+        ij_min : ndarray of int, shape (2,)
+            ``(i_min, j_min)``.
+        """
+        ij = self.grid.indices
+        lo = ij.min(axis=0)
+        n_i, n_j = ij.max(axis=0) - lo + 1
+        out = np.full((self.n_views, n_j, n_i), np.nan, dtype=np.float32)
+        out[:, ij[:, 1] - lo[1], ij[:, 0] - lo[0]] = self.samples
+        return out, lo
+
+
+def _grid_with_camera(grid: MicrolensGrid, camera: Camera | None) -> MicrolensGrid:
+    """The grid, carrying ``camera`` when one is given (a shallow copy)."""
+    if camera is None or camera is grid.camera:
+        return grid
+    from dataclasses import replace
+
+    return replace(grid, camera=camera)
+
+
+def _as_image(image: np.ndarray | str | os.PathLike, what: str) -> tuple[np.ndarray, Any]:
+    if isinstance(image, (str, os.PathLike)):
+        from plenoptrack.io import read_image
+
+        return read_image(image), image
+    arr = np.asarray(image)
+    if arr.ndim != 2:
+        raise PlenoptrackError(f"{what} must be a 2-D image, got shape {arr.shape}")
+    return arr, None
+
+
+def check_camera_matches(grid: MicrolensGrid, camera: Camera | None,
+                         source: str | os.PathLike | None = None) -> None:
+    """Refuse a camera whose sensor size differs from the grid's image shape."""
+    if camera is None:
+        return
+    w, h = camera.sensor.width_px, camera.sensor.height_px
+    if w is not None and h is not None and (h, w) != tuple(grid.image_shape):
+        raise PlenoptrackError(
+            f"camera sensor is {w}x{h} px but the microlens grid is for "
+            f"{grid.image_shape[1]}x{grid.image_shape[0]} px images", source)
+
+
+def decode(
+    raw: np.ndarray | str | os.PathLike,
+    grid: MicrolensGrid,
+    *,
+    offsets_px: np.ndarray | None = None,
+    samples1d: int = DEFAULT_SAMPLES1D,
+    white: np.ndarray | str | os.PathLike | None = None,
+    dark: np.ndarray | str | os.PathLike | None = None,
+    white_threshold: float = DEFAULT_WHITE_THRESHOLD,
+    camera: Camera | None = None,
+    raw_path: str | os.PathLike | None = None,
+    white_path: str | os.PathLike | None = None,
+    dark_path: str | os.PathLike | None = None,
+) -> LightField:
+    """Decode a raw frame into native light-field samples.
+
+    Parameters
+    ----------
+    raw : ndarray (H, W) or path
+        Raw sensor frame, indexed ``[y_px, x_px]`` (counts). A path is read with
+        :func:`plenoptrack.io.read_image`.
+    grid : MicrolensGrid
+        Micro-image centres; ``raw`` must have ``grid.image_shape``.
+    offsets_px : ndarray, shape (n_views, 2), optional
+        ``(du_px, dv_px)`` view offsets (sensor px, may be fractional). Default: the
+        integer offsets of :func:`view_offsets` (``samples1d``).
+    samples1d : int
+        Aperture diameter in pixels for the default views (default 11 -> 97 views).
+    white : ndarray (H, W) or path, optional
+        White image taken with the same optics. It is decoded the same way and the raw
+        samples are divided by it (devignetting, lens-to-lens gain); samples where the
+        white is below ``white_threshold`` times its reference level (the median of
+        the central view's white samples) are set to NaN, never divided by ~0.
+    dark : ndarray (H, W) or path, optional
+        Dark frame subtracted from ``raw`` before sampling (the white image is used
+        as given).
+    white_threshold : float
+        Relative white level below which samples are invalid (default 0.1).
+    camera : Camera, optional
+        The rig; overrides ``grid.camera``. Needed only for millimetre coordinates.
+    raw_path, white_path, dark_path : path, optional
+        Names used in error messages when arrays are passed.
+
+    Returns
+    -------
+    LightField
+        ``samples`` of shape ``(n_views, n_lenses)`` float32, NaN where invalid.
+
+    Raises
+    ------
+    PlenoptrackError
+        If an image does not have the grid's shape (the message names the file), or
+        an option value is impossible.
+    """
+    raw_arr, p = _as_image(raw, "raw frame")
+    raw_path = raw_path if raw_path is not None else p
+    grid.check_image(raw_arr, raw_path)
+    check_camera_matches(grid, camera)
+    if not (0.0 <= white_threshold < 1.0):
+        raise PlenoptrackError(f"white threshold must be in [0, 1), got {white_threshold}")
+    offs = (view_offsets(samples1d) if offsets_px is None
+            else np.asarray(offsets_px, dtype=float).reshape(-1, 2))
+    if len(offs) == 0 or not np.isfinite(offs).all():
+        raise PlenoptrackError("view offsets must be a non-empty array of finite numbers")
+    img = raw_arr
+    meta: dict[str, Any] = {"raw": None if raw_path is None else str(raw_path)}
+    if dark is not None:
+        dark_arr, dp = _as_image(dark, "dark frame")
+        dark_path = dark_path if dark_path is not None else dp
+        grid.check_image(dark_arr, dark_path)
+        img = np.asarray(raw_arr, dtype=np.float32) - np.asarray(dark_arr, dtype=np.float32)
+        meta["dark"] = None if dark_path is None else str(dark_path)
+    centres = grid.centres_px
+    samples = sample_image(img, centres, offs)
+    normalised = False
+    if white is not None:
+        white_arr, wp = _as_image(white, "white image")
+        white_path = white_path if white_path is not None else wp
+        grid.check_image(white_arr, white_path)
+        wsamp = sample_image(white_arr, centres, offs)
+        ref_s = sample_image(white_arr, centres, np.zeros((1, 2)))[0]
+        ref_s = ref_s[np.isfinite(ref_s)]
+        ref = float(np.median(ref_s)) if len(ref_s) else 0.0
+        if not (math.isfinite(ref) and ref > 0):
+            raise PlenoptrackError("white image is dark at the micro-image centres; is it a "
+                                   "white image taken with this microlens grid?", white_path)
+        bad = ~(wsamp >= white_threshold * ref)  # also catches NaN
+        with np.errstate(divide="ignore", invalid="ignore"):
+            np.divide(samples, wsamp, out=samples)
+        samples[bad] = np.nan
+        normalised = True
+        meta.update(white=None if white_path is None else str(white_path),
+                    white_reference=ref, white_threshold=white_threshold)
+    return LightField(samples=samples, offsets_px=offs, grid=grid,
+                      camera=camera if camera is not None else grid.camera,
+                      normalised=normalised, meta=meta)

@@ -1,0 +1,309 @@
+"""Perspective views: native light-field samples resampled onto a square grid.
+
+The native samples of a view sit at the microlens centres (a hexagonal or rectangular
+lattice). For image processing they are resampled, as LFIT does, onto a square grid
+aligned with the sensor: view pixel ``(row, col)`` is the point of the microlens plane
+whose micro-image centre would be at sensor position ``(x0_px + col * step_px,
+y0_px + row * step_px)``, i.e. ``s = s0 + col * step``, ``t = t0 + row * step`` (mm).
+
+Interpolation is linear in lattice-index space (``grid.fractional_indices``):
+barycentric in the lattice triangle for a hexagonal array, bilinear in the lattice
+cell for a rectangular one. The lens positions are the same for every view, so the
+weights are computed once (:class:`Resampler`, a fixed-width sparse matrix
+``n_pixels x n_lenses``) and applied to all views together.
+
+Default step: half the micro-image pitch for hexagonal arrays (LFIT's choice: for an
+unrotated array the view columns fall on every lens column, since alternate hexagonal rows
+are staggered by half a pitch, and the lens rows, spaced 0.866 pitch, are oversampled, so
+the resampling loses nothing of the native sampling in either direction) and one pitch for
+rectangular arrays (the native sampling).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit, prange
+
+from plenoptrack.camera import Camera
+from plenoptrack.errors import PlenoptrackError
+from plenoptrack.lightfield.decode import LightField, _grid_with_camera
+from plenoptrack.mla.grid import MicrolensGrid
+
+
+@njit(parallel=True, cache=True)
+def _apply_weights(samples, idx, w, out):  # pragma: no cover - numba
+    """out[m, p] = sum_q w[p, q] samples[m, idx[p, q]]; NaN where idx[p, 0] < 0."""
+    n_v = samples.shape[0]
+    n_out, kk = idx.shape
+    for m in prange(n_v):
+        for p in range(n_out):
+            if idx[p, 0] < 0:
+                out[m, p] = np.nan
+                continue
+            acc = 0.0
+            for q in range(kk):
+                wq = w[p, q]
+                if wq != 0.0:
+                    acc += wq * samples[m, idx[p, q]]
+            out[m, p] = acc
+
+
+def default_step_px(grid: MicrolensGrid) -> float:
+    """Default view-pixel step: pitch / 2 for hexagonal grids, the pitch for rectangular."""
+    return grid.pitch_px / 2.0 if grid.layout == "hexagonal" else grid.pitch_px
+
+
+@dataclass
+class Resampler:
+    """Precomputed interpolation from native lens samples to a square view grid.
+
+    Attributes
+    ----------
+    idx : ndarray of int64, shape (n_pixels, K)
+        Lens numbers (rows of the grid) of the ``K`` interpolation vertices of each view
+        pixel (``K = 3`` hexagonal, ``4`` rectangular); ``idx[p, 0] = -1`` marks a pixel
+        outside the microlens array.
+    weights : ndarray of float64, shape (n_pixels, K)
+        Interpolation weights (sum to 1 on valid pixels).
+    shape : tuple of int
+        ``(n_rows, n_cols)`` of the view images.
+    x0_px, y0_px, step_px : float
+        Sensor position (micro-image-centre space, px) of view pixel (0, 0) and the pixel
+        step: pixel ``(row, col)`` corresponds to ``(x0_px + col*step_px, y0_px +
+        row*step_px)``.
+    n_lenses : int
+    """
+
+    idx: np.ndarray
+    weights: np.ndarray
+    shape: tuple[int, int]
+    x0_px: float
+    y0_px: float
+    step_px: float
+    n_lenses: int
+
+    @classmethod
+    def for_grid(cls, grid: MicrolensGrid, step_px: float | None = None) -> Resampler:
+        """Build the weights for ``grid`` on a square grid of step ``step_px`` (px).
+
+        The grid covers the bounding box of the micro-image centres, starting at the
+        smallest ``x_px`` and ``y_px``.
+        """
+        step = default_step_px(grid) if step_px is None else float(step_px)
+        if not (np.isfinite(step) and step > 0):
+            raise PlenoptrackError(f"view pixel step must be positive, got {step_px}")
+        c = grid.centres_px
+        lo, hi = c.min(axis=0), c.max(axis=0)
+        n_cols = int(np.floor((hi[0] - lo[0]) / step + 1e-9)) + 1
+        n_rows = int(np.floor((hi[1] - lo[1]) / step + 1e-9)) + 1
+        if n_rows * n_cols > 200_000_000:
+            raise PlenoptrackError(f"view pixel step {step} px gives {n_cols}x{n_rows} px "
+                                   "views; choose a larger step")
+        xs = lo[0] + step * np.arange(n_cols)
+        ys = lo[1] + step * np.arange(n_rows)
+        pts = np.empty((n_rows, n_cols, 2))
+        pts[..., 0] = xs[None, :]
+        pts[..., 1] = ys[:, None]
+        fij = grid.fractional_indices(pts.reshape(-1, 2))
+        # snap values within 1e-9 of an integer (pixels exactly on a lens)
+        rnd = np.round(fij)
+        fij = np.where(np.abs(fij - rnd) < 1e-9, rnd, fij)
+        base = np.floor(fij).astype(np.int64)
+        a = fij[:, 0] - base[:, 0]
+        b = fij[:, 1] - base[:, 1]
+        if grid.layout == "hexagonal":
+            a1, a2 = grid.basis_px
+            if np.linalg.norm(a1 - a2) <= np.linalg.norm(a1 + a2):
+                # 60 degrees between a1 and a2: the short diagonal joins (1,0) and (0,1)
+                upper = a + b > 1.0
+                di = np.where(upper[:, None], [[1, 1, 0]], [[0, 1, 0]])
+                dj = np.where(upper[:, None], [[1, 0, 1]], [[0, 0, 1]])
+                w = np.where(upper[:, None],
+                             np.stack([a + b - 1.0, 1.0 - b, 1.0 - a], axis=1),
+                             np.stack([1.0 - a - b, a, b], axis=1))
+            else:
+                # 120 degrees: the short diagonal joins (0,0) and (1,1)
+                lower = a >= b
+                di = np.where(lower[:, None], [[0, 1, 1]], [[0, 0, 1]])
+                dj = np.where(lower[:, None], [[0, 0, 1]], [[0, 1, 1]])
+                w = np.where(lower[:, None], np.stack([1.0 - a, a - b, b], axis=1),
+                             np.stack([1.0 - b, b - a, a], axis=1))
+        else:
+            di = np.broadcast_to(np.array([[0, 1, 0, 1]]), (len(a), 4))
+            dj = np.broadcast_to(np.array([[0, 0, 1, 1]]), (len(a), 4))
+            w = np.stack([(1 - a) * (1 - b), a * (1 - b), (1 - a) * b, a * b], axis=1)
+        vi = base[:, 0:1] + di
+        vj = base[:, 1:2] + dj
+        ij = grid.indices
+        ilo, jlo = ij.min(axis=0)
+        ni, nj = ij.max(axis=0) - ij.min(axis=0) + 1
+        table = np.full((nj + 2, ni + 2), -1, dtype=np.int64)  # 1-cell border of -1
+        table[ij[:, 1] - jlo + 1, ij[:, 0] - ilo + 1] = np.arange(len(ij))
+        ti = np.clip(vi - ilo + 1, 0, ni + 1)
+        tj = np.clip(vj - jlo + 1, 0, nj + 1)
+        idx = table[tj, ti]
+        needed = w > 1e-12
+        ok = np.all((idx >= 0) | ~needed, axis=1)
+        # vertices of zero weight that are missing: point them at a present vertex
+        first = np.take_along_axis(idx, np.argmax(idx >= 0, axis=1)[:, None], axis=1)
+        idx = np.where(idx >= 0, idx, first)
+        w = np.where(needed, w, 0.0)
+        idx[~ok] = -1
+        w[~ok] = 0.0
+        return cls(idx=np.ascontiguousarray(idx), weights=np.ascontiguousarray(w),
+                   shape=(n_rows, n_cols), x0_px=float(lo[0]), y0_px=float(lo[1]),
+                   step_px=step, n_lenses=grid.n_lenses)
+
+    @property
+    def inside(self) -> np.ndarray:
+        """Boolean image ``(n_rows, n_cols)``: pixels covered by the microlens array."""
+        return (self.idx[:, 0] >= 0).reshape(self.shape)
+
+    @property
+    def matrix(self):
+        """The weights as a ``scipy.sparse.csr_matrix`` of shape (n_pixels, n_lenses)."""
+        from scipy import sparse
+
+        n_out, k = self.idx.shape
+        ok = self.idx[:, 0] >= 0
+        rows = np.repeat(np.arange(n_out), k).reshape(n_out, k)[ok]
+        return sparse.csr_matrix((self.weights[ok].ravel(), (rows.ravel(),
+                                  self.idx[ok].ravel())), shape=(n_out, self.n_lenses))
+
+    def apply(self, samples: np.ndarray) -> np.ndarray:
+        """Resample native samples ``(n_views, n_lenses)`` -> ``(n_views, n_rows, n_cols)``.
+
+        NaN samples propagate to the pixels that use them; pixels outside the
+        microlens array are NaN.
+        """
+        s = np.ascontiguousarray(samples, dtype=np.float32)
+        if s.ndim == 1:
+            s = s[None]
+        if s.shape[1] != self.n_lenses:
+            raise PlenoptrackError(f"samples have {s.shape[1]} lenses, the resampler was "
+                                   f"built for {self.n_lenses}")
+        out = np.empty((s.shape[0], self.shape[0] * self.shape[1]), dtype=np.float32)
+        _apply_weights(s, self.idx, self.weights, out)
+        return out.reshape(s.shape[0], *self.shape)
+
+
+@dataclass
+class Views:
+    """Perspective views on a square, sensor-aligned grid.
+
+    Attributes
+    ----------
+    images : ndarray of float32, shape (n_views, n_rows, n_cols)
+        ``images[m, row, col]``: view ``m`` at microlens-plane point
+        ``(s, t) = (s0 + col * step, t0 + row * step)``. NaN outside the microlens array
+        and where native samples are invalid.
+    offsets_px : ndarray, shape (n_views, 2)
+        ``(du_px, dv_px)`` sensor-pixel offset of each view from the micro-image centres.
+    x0_px, y0_px, step_px : float
+        Micro-image-centre sensor position (px) of view pixel (0, 0) and the step (px).
+    grid : MicrolensGrid
+    camera : Camera or None
+        Needed for the millimetre properties.
+    native : LightField or None
+        The exact native samples the views were made from (for centroid work on the
+        hexagonal lattice).
+    """
+
+    images: np.ndarray
+    offsets_px: np.ndarray
+    x0_px: float
+    y0_px: float
+    step_px: float
+    grid: MicrolensGrid
+    camera: Camera | None = None
+    native: LightField | None = None
+
+    @property
+    def n_views(self) -> int:
+        return int(self.images.shape[0])
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """``(n_rows, n_cols)`` of each view."""
+        return int(self.images.shape[1]), int(self.images.shape[2])
+
+    def require_camera(self) -> Camera:
+        if self.camera is not None:
+            return self.camera
+        return self.grid.require_camera()
+
+    @property
+    def uv_mm(self) -> np.ndarray:
+        """``(u, v)`` of each view, mm, shape (n_views, 2): ``-(du, dv) p_p l_i / f_mu``."""
+        return -self.offsets_px * self.require_camera().uv_per_pixel_mm
+
+    def _mm_per_px(self) -> float:
+        cam = self.require_camera()
+        return cam._need("sensor", "pixel_pitch_mm") / cam.micro_image_scale
+
+    @property
+    def step_mm(self) -> float:
+        """View pixel step on the microlens plane, mm."""
+        return self.step_px * self._mm_per_px()
+
+    @property
+    def st0_mm(self) -> np.ndarray:
+        """``(s0, t0)``: microlens-plane position of view pixel (0, 0), mm."""
+        g = _grid_with_camera(self.grid, self.camera)
+        return g.sensor_px_to_mm(np.array([self.x0_px, self.y0_px])) / \
+            self.require_camera().micro_image_scale
+
+    def st_of_pixel(self, row: np.ndarray | float, col: np.ndarray | float):
+        """``(s, t)`` mm of (fractional) view pixel coordinates ``(row, col)``."""
+        s0, t0 = self.st0_mm
+        step = self.step_mm
+        return s0 + np.asarray(col, dtype=float) * step, t0 + np.asarray(row, dtype=float) * step
+
+    def pixel_of_st(self, s: np.ndarray | float, t: np.ndarray | float):
+        """``(row, col)`` (fractional view pixels) of microlens-plane points ``(s, t)`` mm."""
+        s0, t0 = self.st0_mm
+        step = self.step_mm
+        return (np.asarray(t, dtype=float) - t0) / step, (np.asarray(s, dtype=float) - s0) / step
+
+    def st_axes_mm(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(s, t)`` of the view columns (n_cols,) and rows (n_rows,), mm."""
+        s, _ = self.st_of_pixel(0.0, np.arange(self.shape[1]))
+        _, t = self.st_of_pixel(np.arange(self.shape[0]), 0.0)
+        return s, t
+
+    def view_index(self, du_px: float, dv_px: float) -> int:
+        """Index of the view at offset ``(du_px, dv_px)``."""
+        d = np.abs(self.offsets_px - np.array([du_px, dv_px], dtype=float)).max(axis=1)
+        hit = np.flatnonzero(d < 1e-6)
+        if not len(hit):
+            raise PlenoptrackError(f"no view at pixel offset ({du_px}, {dv_px})")
+        return int(hit[0])
+
+
+def perspective_views(lf: LightField, *, step_px: float | None = None,
+                      resampler: Resampler | None = None) -> Views:
+    """Resample a decoded light field onto square, sensor-aligned view images.
+
+    Parameters
+    ----------
+    lf : LightField
+        Native samples ``(n_views, n_lenses)``.
+    step_px : float, optional
+        View pixel step in micro-image-centre sensor pixels (default
+        :func:`default_step_px`: pitch/2 hexagonal, pitch rectangular). On the microlens
+        plane this is ``step_px * p_p / ((l_i + f_mu) / l_i)`` mm.
+    resampler : Resampler, optional
+        Reuse precomputed weights (frames of one sequence share the grid).
+
+    Returns
+    -------
+    Views
+        ``images`` of shape ``(n_views, n_rows, n_cols)`` float32, indexed
+        ``[view, row (t), col (s)]``.
+    """
+    rs = resampler if resampler is not None else Resampler.for_grid(lf.grid, step_px)
+    imgs = rs.apply(lf.samples)
+    return Views(images=imgs, offsets_px=lf.offsets_px.copy(), x0_px=rs.x0_px, y0_px=rs.y0_px,
+                 step_px=rs.step_px, grid=lf.grid, camera=lf.camera, native=lf)
