@@ -1,5 +1,230 @@
-"""CLI verbs (being written)."""
+"""``plenoptrack simulate``: synthetic plenoptic frames with ground truth.
+
+Verbs: ``camera`` (write a rig TOML), ``white`` (flat field + micro-image centres),
+``dots`` (dot-card target + dot positions), ``particles`` (random spheres + their
+positions). Images are written as unsigned-integer TIFF (16-bit, or 32-bit for a 32-bit
+camera) in counts, indexed ``[row, column]``; truth tables as CSV (or Parquet when the
+name ends in ``.parquet``). Lengths in mm, object positions in the target frame (x with
+columns, y with rows, z away from the camera, from the nominal focal plane).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import pandas as pd
+import typer
+
+from plenoptrack.camera import Camera
+from plenoptrack.cli.common import check_output, progress
+from plenoptrack.errors import PlenoptrackError
+from plenoptrack.io import atomic_path, write_tiff
+
+sim_app = typer.Typer(
+    name="simulate",
+    help="Synthetic plenoptic frames (white, dot targets, particle fields) with ground truth.",
+    no_args_is_help=True,
+)
+
+CameraOpt = Annotated[Path, typer.Option("--camera", "-c", help="Camera TOML file.")]
+OutOpt = Annotated[Path, typer.Option("--output", "-o", help="Output image (TIFF).")]
+TruthOpt = Annotated[Path | None, typer.Option(
+    "--truth", help="Ground-truth table (CSV/Parquet); default beside the image.")]
+SeedOpt = Annotated[int, typer.Option(help="Random seed (jitter and noise).")]
+NoNoiseOpt = Annotated[bool, typer.Option("--no-noise", help="Noise-free expectation.")]
+RaysOpt = Annotated[int, typer.Option(help="Rays per pixel (a square number).")]
+ExposureOpt = Annotated[float, typer.Option(help="White level as a fraction of full well.")]
+TiltOpt = Annotated[tuple[float, float], typer.Option(
+    help="Target tilt about x then y, degrees.")]
+ShiftOpt = Annotated[tuple[float, float, float], typer.Option(
+    help="Target translation in the camera frame, mm.")]
 
 
-def register(app):
-    pass
+def _truth_path(out: Path, truth: Path | None, suffix: str) -> Path:
+    if truth is not None:
+        return check_output(truth)
+    return out.with_name(out.stem + suffix + ".csv")
+
+
+def _render_and_write(cam: Camera, scene, out: Path, truth_path: Path, key: str, *, seed: int,
+                      noise: bool, rays: int, exposure: float, tilt=(0.0, 0.0),
+                      shift=(0.0, 0.0, 0.0)) -> None:
+    from plenoptrack.simulate import render
+
+    check_output(out)
+    check_output(truth_path)
+    if out.suffix.lower() not in (".tif", ".tiff"):
+        raise PlenoptrackError("output image must be a .tif/.tiff file", out)
+    with progress(f"rendering {out.name}", total=cam.sensor.height_px) as advance:
+        res = render(cam, scene, rays_per_pixel=rays, seed=seed, noise=noise,
+                     exposure=exposure, tilt_deg=tilt, translation_mm=shift, progress=advance)
+    dtype = np.uint16 if cam.sensor.bit_depth <= 16 else np.uint32
+    img = np.rint(res.image).astype(dtype)
+    table = res.truth[key]
+    # write both or neither: the table first into a temp file, renamed after the image
+    with atomic_path(truth_path) as tmp_truth:
+        if truth_path.suffix.lower() == ".parquet":
+            table.to_parquet(tmp_truth, index=False)
+        else:
+            table.to_csv(tmp_truth, index=False)
+        write_tiff(out, img)
+    typer.echo(f"wrote {out} ({img.shape[1]}x{img.shape[0]} px, {res.meta['seconds']:.1f} s) "
+               f"and {truth_path} ({len(table)} rows)")
+
+
+def _load(camera: Path) -> Camera:
+    return Camera.from_toml(camera)
+
+
+@sim_app.command("camera")
+def camera_cmd(
+    output: Annotated[Path, typer.Option("--output", "-o", help="Camera TOML to write.")],
+    preset: Annotated[str, typer.Option(help="small (1600x1064 px) or seed (6600x4400 px).")]
+    = "small",
+    layout: Annotated[str, typer.Option(help="Microlens layout: hex or rect.")] = "hex",
+    rotation_deg: Annotated[float, typer.Option(help="Microlens array rotation, degrees.")] = 0.0,
+    width_px: Annotated[int | None, typer.Option(help="Sensor width, px.")] = None,
+    height_px: Annotated[int | None, typer.Option(help="Sensor height, px.")] = None,
+    magnification: Annotated[float, typer.Option(help="Nominal magnification (negative).")]
+    = -0.5,
+    distortion_k1: Annotated[float, typer.Option(help="Radial distortion k1.")] = 0.0,
+    distortion_k2: Annotated[float, typer.Option(help="Radial distortion k2.")] = 0.0,
+    offset_mm: Annotated[tuple[float, float], typer.Option(
+        help="Microlens (0, 0) position from the optical axis, mm.")] = (0.0, 0.0),
+) -> None:
+    """Write a camera TOML for simulations (the seed optics on a chosen sensor)."""
+    from plenoptrack.simulate import seed_camera
+
+    lay = {"hex": "hexagonal", "hexagonal": "hexagonal", "rect": "rectangular",
+           "rectangular": "rectangular"}.get(layout.lower())
+    if lay is None:
+        raise PlenoptrackError(f"--layout must be hex or rect, got {layout!r}")
+    if preset not in ("small", "seed"):
+        raise PlenoptrackError(f"--preset must be small or seed, got {preset!r}")
+    if not magnification < 0:
+        raise PlenoptrackError(f"--magnification must be negative, got {magnification}")
+    for name, v in (("--rotation-deg", rotation_deg), ("--distortion-k1", distortion_k1),
+                    ("--distortion-k2", distortion_k2), ("--offset-mm", offset_mm[0]),
+                    ("--offset-mm", offset_mm[1])):
+        if not math.isfinite(v):
+            raise PlenoptrackError(f"{name} must be finite")
+    cam = seed_camera(magnification=magnification, layout=lay)
+    w, h = (1600, 1064) if preset == "small" else (6600, 4400)
+    w = width_px if width_px is not None else w
+    h = height_px if height_px is not None else h
+    if w < 16 or h < 16:
+        raise PlenoptrackError(f"sensor must be at least 16x16 px, got {w}x{h}")
+    cam = replace(
+        cam,
+        sensor=replace(cam.sensor, width_px=w, height_px=h),
+        microlens_array=replace(cam.microlens_array, rotation_deg=rotation_deg,
+                                offset_x_mm=offset_mm[0], offset_y_mm=offset_mm[1]),
+        main_lens=replace(cam.main_lens, distortion_k1=distortion_k1,
+                          distortion_k2=distortion_k2),
+    )
+    cam = Camera.from_dict(cam.to_dict())  # validate
+    check_output(output)
+    with atomic_path(output) as tmp:
+        tmp.write_text(cam.to_toml())
+    typer.echo(f"wrote {output}")
+
+
+@sim_app.command("white")
+def white_cmd(
+    camera: CameraOpt,
+    output: OutOpt,
+    truth: TruthOpt = None,
+    seed: SeedOpt = 0,
+    no_noise: NoNoiseOpt = False,
+    rays_per_pixel: RaysOpt = 64,
+    exposure: ExposureOpt = 0.7,
+) -> None:
+    """White (flat-field) image; truth: micro-image centres (i, j, x_px, y_px, inside)."""
+    from plenoptrack.simulate import White
+
+    cam = _load(camera)
+    _render_and_write(cam, White(), output, _truth_path(output, truth, "_centres"),
+                      "micro_images", seed=seed, noise=not no_noise, rays=rays_per_pixel,
+                      exposure=exposure)
+
+
+@sim_app.command("dots")
+def dots_cmd(
+    camera: CameraOpt,
+    output: OutOpt,
+    z_mm: Annotated[float, typer.Option(help="Card depth from the nominal focal plane, mm.")],
+    spacing_mm: Annotated[float, typer.Option(help="Dot spacing, mm.")],
+    dot_diameter_mm: Annotated[float, typer.Option(help="Dot diameter, mm.")],
+    truth: TruthOpt = None,
+    bright: Annotated[bool, typer.Option("--bright", help="Bright dots on black.")] = False,
+    extent_mm: Annotated[tuple[float, float] | None, typer.Option(
+        help="Printed area width height, mm (default: unbounded).")] = None,
+    tilt_deg: TiltOpt = (0.0, 0.0),
+    shift_mm: ShiftOpt = (0.0, 0.0, 0.0),
+    seed: SeedOpt = 0,
+    no_noise: NoNoiseOpt = False,
+    rays_per_pixel: RaysOpt = 64,
+    exposure: ExposureOpt = 0.7,
+) -> None:
+    """Dot-card target; truth: dots (i, j, x_mm, y_mm, z_mm target frame, camera frame, ...)."""
+    from plenoptrack.simulate import DotCard
+
+    cam = _load(camera)
+    scene = DotCard(z_mm=z_mm, spacing_mm=spacing_mm, dot_diameter_mm=dot_diameter_mm,
+                    dark_dots=not bright, extent_mm=extent_mm)
+    _render_and_write(cam, scene, output, _truth_path(output, truth, "_dots"), "dots",
+                      seed=seed, noise=not no_noise, rays=rays_per_pixel, exposure=exposure,
+                      tilt=tilt_deg, shift=shift_mm)
+
+
+@sim_app.command("particles")
+def particles_cmd(
+    camera: CameraOpt,
+    output: OutOpt,
+    n: Annotated[int, typer.Option("-n", "--n", help="Number of spheres.")] = 40,
+    diameter_mm: Annotated[tuple[float, float], typer.Option(
+        help="Diameter range min max, mm.")] = (0.5, 1.0),
+    z_lim: Annotated[tuple[float, float], typer.Option(help="Depth range, mm.")] = (-10.0, 10.0),
+    xy_fill: Annotated[float, typer.Option(
+        help="Fraction of the field of view (at z=0) the centres are drawn in.")] = 0.9,
+    min_separation_mm: Annotated[float, typer.Option(help="Smallest surface gap, mm.")] = 0.0,
+    table: Annotated[Path | None, typer.Option(
+        help="Use these spheres (x_mm,y_mm,z_mm,diameter_mm) instead of random ones.")] = None,
+    truth: TruthOpt = None,
+    bright: Annotated[bool, typer.Option(
+        "--bright", help="Bright particles on black (default: backlit shadows).")] = False,
+    tilt_deg: TiltOpt = (0.0, 0.0),
+    shift_mm: ShiftOpt = (0.0, 0.0, 0.0),
+    seed: SeedOpt = 0,
+    no_noise: NoNoiseOpt = False,
+    rays_per_pixel: RaysOpt = 64,
+    exposure: ExposureOpt = 0.7,
+) -> None:
+    """Field of opaque spheres; truth: x_mm, y_mm, z_mm, diameter_mm (+ camera frame)."""
+    from plenoptrack.io import read_table
+    from plenoptrack.simulate import Rig, SphereField, random_spheres
+
+    cam = _load(camera)
+    if table is not None:
+        spheres = read_table(table)
+    else:
+        if not 0 < xy_fill <= 2:
+            raise PlenoptrackError(f"--xy-fill must be in (0, 2], got {xy_fill}")
+        if z_lim[1] < z_lim[0]:
+            raise PlenoptrackError(f"--z-lim must be min max, got {z_lim}")
+        hw, hh = Rig.from_camera(cam).field_of_view_mm(0.0)
+        vol = ((-hw * xy_fill, hw * xy_fill), (-hh * xy_fill, hh * xy_fill), tuple(z_lim))
+        spheres = random_spheres(n, vol, tuple(diameter_mm), seed=seed,
+                                 min_separation=min_separation_mm)
+    scene = SphereField(pd.DataFrame(spheres), backlit=not bright)
+    _render_and_write(cam, scene, output, _truth_path(output, truth, "_truth"), "spheres",
+                      seed=seed, noise=not no_noise, rays=rays_per_pixel, exposure=exposure,
+                      tilt=tilt_deg, shift=shift_mm)
+
+
+def register(app: typer.Typer) -> None:
+    app.add_typer(sim_app, name="simulate")
