@@ -21,33 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from plenoptrack.camera import Camera
 from plenoptrack.lightfield import Resampler, decode, focal_stack, perspective_views, refocus
-from plenoptrack.mla import MicrolensGrid
-from plenoptrack.simulate import seed_camera
-
-
-def lattice_grid(cam: Camera) -> MicrolensGrid:
-    """MicrolensGrid of a camera's ideal lattice (micro-images fully on the sensor)."""
-    h, w = cam.sensor.height_px, cam.sensor.width_px
-    p = cam.sensor.pixel_pitch_mm
-    sc = cam.micro_image_scale
-    pitch = cam.microlens_array.pitch_mm * sc / p
-    r = np.radians(cam.microlens_array.rotation_deg)
-    ang = np.pi / 3 if cam.microlens_array.layout == "hexagonal" else np.pi / 2
-    basis = pitch * np.array([[np.cos(r), np.sin(r)], [np.cos(r + ang), np.sin(r + ang)]])
-    centre = np.array([(w - 1) / 2, (h - 1) / 2])
-    origin = centre + np.array([cam.microlens_array.offset_x_mm,
-                                cam.microlens_array.offset_y_mm]) * sc / p
-    n = int(np.hypot(w, h) / pitch) + 2
-    ii, jj = np.meshgrid(np.arange(-n, n + 1), np.arange(-n, n + 1))
-    ij = np.stack([ii.ravel(), jj.ravel()], 1)
-    c = origin + ij @ basis
-    m = pitch / 2
-    keep = (c[:, 0] >= m) & (c[:, 0] <= w - 1 - m) & (c[:, 1] >= m) & (c[:, 1] <= h - 1 - m)
-    return MicrolensGrid(layout=cam.microlens_array.layout, image_shape=(h, w),
-                         origin_px=origin, basis_px=basis, indices=ij[keep],
-                         measured_px=c[keep], brightness=np.ones(int(keep.sum())), camera=cam)
+from plenoptrack.simulate import ideal_grid, seed_camera
 
 
 def peak_rss_mb() -> float:
@@ -84,7 +59,7 @@ def pipeline(raw_path: str, white_path: str) -> None:
     from plenoptrack.io import read_image
 
     base = peak_rss_mb()
-    grid = lattice_grid(seed_camera())
+    grid = ideal_grid(seed_camera())
     t0 = time.perf_counter()
     raw, white = read_image(raw_path), read_image(white_path)
     t1 = time.perf_counter()
@@ -113,7 +88,7 @@ def main() -> None:
 
     cam = seed_camera()
     t = time.perf_counter()
-    grid = lattice_grid(cam)
+    grid = ideal_grid(cam)
     t_grid = time.perf_counter() - t
     rng = np.random.default_rng(0)
     raw16 = rng.integers(0, 65535, size=grid.image_shape, dtype=np.uint16)

@@ -92,3 +92,17 @@ def test_check_image_shape():
     g = _hex_grid()
     with pytest.raises(PlenoptrackError, match="400x300"):
         g.check_image(np.zeros((301, 400)), "raw.tif")
+
+
+@pytest.mark.parametrize("layout, rot", [("hexagonal", 0.3), ("rectangular", -2.0)])
+def test_ideal_grid_is_the_simulated_lattice(layout, rot):
+    from plenoptrack.simulate import ideal_grid, micro_image_centres
+
+    cam = small_camera(width_px=300, height_px=200, layout=layout, rotation_deg=rot)
+    g = ideal_grid(cam)
+    truth = micro_image_centres(cam)
+    truth = truth[truth["inside"]]
+    assert g.n_lenses == len(truth) and g.layout == layout
+    np.testing.assert_allclose(g.centres_px, truth[["x_px", "y_px"]].to_numpy(), atol=1e-9)
+    assert g.rotation_deg == pytest.approx(rot)
+    assert g.pitch_px == pytest.approx(14.0 * cam.micro_image_scale)

@@ -19,7 +19,7 @@ full scale ``2**bit_depth - 1``; ``noise=True`` adds Poisson photon noise on ele
 conventions: ``docs/conventions.md`` and :mod:`plenoptrack.simulate.geometry`.
 """
 
-from plenoptrack.simulate.geometry import Pose, Rig, micro_image_centres
+from plenoptrack.simulate.geometry import Pose, Rig, ideal_grid, micro_image_centres
 from plenoptrack.simulate.presets import seed_camera, small_camera
 from plenoptrack.simulate.render import SimResult, render, render_radiance
 from plenoptrack.simulate.scenes import (
@@ -40,6 +40,7 @@ __all__ = [
     "SimResult",
     "SphereField",
     "White",
+    "ideal_grid",
     "micro_image_centres",
     "random_spheres",
     "render",

@@ -25,6 +25,7 @@ import pandas as pd
 
 from plenoptrack.camera import Camera
 from plenoptrack.errors import PlenoptrackError
+from plenoptrack.mla.grid import MicrolensGrid
 
 
 @dataclass(frozen=True)
@@ -287,3 +288,24 @@ def micro_image_centres(camera: Camera) -> pd.DataFrame:
         "s_mm": st[order, 0],
         "t_mm": st[order, 1],
     })
+
+
+def ideal_grid(camera: Camera) -> MicrolensGrid:
+    """The camera's exact micro-image lattice as a :class:`MicrolensGrid` (no calibration).
+
+    The lenses are those of :func:`micro_image_centres` whose micro-image lies fully on
+    the sensor (``inside``); the lattice vectors are the microlens lattice scaled onto the
+    sensor. For tests and benchmarks that must not depend on the white-image calibration.
+    """
+    rig = Rig.from_camera(camera)
+    table = micro_image_centres(camera)
+    table = table[table["inside"]]
+    k = rig.scale / rig.pixel_pitch  # microlens plane mm -> sensor px
+    origin = rig.mm_to_px(rig.lens_centres(np.zeros((1, 2))) * rig.scale)[0]
+    xy = table[["x_px", "y_px"]].to_numpy()
+    return MicrolensGrid(
+        layout=camera.microlens_array.layout, image_shape=(rig.height_px, rig.width_px),
+        origin_px=origin, basis_px=rig.basis * k, indices=table[["i", "j"]].to_numpy(),
+        measured_px=xy, brightness=np.ones(len(xy)), camera=camera,
+        meta={"source": "simulator ground truth"},
+    )
