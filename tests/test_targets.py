@@ -1,0 +1,215 @@
+"""Dot-card target detection against simulator ground truth.
+
+Rig: seed optics (M = -0.5, hexagonal MLA) on a 640 x 480 sensor; card spacing 0.8 mm, dot
+diameter 0.4 mm (0.4 / 0.2 mm on the microlens plane: about 10.4 / 5.2 view pixels).
+Ground truth: the simulator's dot table (target indices, camera-frame position, chief-ray
+microlens-plane position ``s_mm, t_mm`` of the central view).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from plenoptrack.errors import PlenoptrackError
+from plenoptrack.lightfield import decode, perspective_views
+from plenoptrack.mla import MicrolensGrid
+from plenoptrack.simulate import DotCard, White, micro_image_centres, render, small_camera
+from plenoptrack.targets import associate_grid, detect_target, find_dots
+
+SPACING, DIAM = 0.8, 0.4
+
+
+@pytest.fixture(scope="module")
+def rig():
+    cam = small_camera(width_px=640, height_px=480)
+    mc = micro_image_centres(cam)
+    ij = mc[["i", "j"]].to_numpy()
+    xy = mc[["x_px", "y_px"]].to_numpy()
+    coef, *_ = np.linalg.lstsq(np.column_stack([np.ones(len(ij)), ij]), xy, rcond=None)
+    g = MicrolensGrid(layout=cam.microlens_array.layout,
+                      image_shape=(cam.sensor.height_px, cam.sensor.width_px),
+                      origin_px=coef[0], basis_px=coef[1:], indices=ij, measured_px=xy,
+                      brightness=np.ones(len(ij)), camera=cam)
+    white = render(cam, White(), noise=False, rays_per_pixel=16).image
+    return cam, g, white
+
+
+def card_views(rig, z, *, dark=True, tilt=(0.0, 0.0), extent=None, offset=(0.0, 0.0), seed=0,
+               background=0.0):
+    cam, g, white = rig
+    r = render(cam, DotCard(z, SPACING, DIAM, dark_dots=dark, extent_mm=extent,
+                            offset_mm=offset, background=background),
+               noise=True, rays_per_pixel=16, tilt_deg=tilt, seed=seed)
+    return perspective_views(decode(r.image, g, white=white)), r.truth["dots"]
+
+
+def truth_view_px(views, dots):
+    """Central-view truth positions as view pixels (x = col, y = row)."""
+    rr, cc = views.pixel_of_st(dots.s_mm.to_numpy(), dots.t_mm.to_numpy())
+    return np.column_stack([cc, rr])
+
+
+def truth_origin(cam, dots):
+    """(i, j) of the truth dot whose central-view image is nearest the sensor centre."""
+    w, h = cam.sensor.width_px, cam.sensor.height_px
+    k = int(np.argmin(np.hypot(dots.x_px - (w - 1) / 2, dots.y_px - (h - 1) / 2)))
+    return int(dots.i.iloc[k]), int(dots.j.iloc[k])
+
+
+@pytest.fixture(scope="module")
+def frontal(rig):
+    return card_views(rig, 0.0, seed=1)
+
+
+def test_centre_view_centroids_vs_truth(frontal):
+    """Noisy frontal card at z = 0: the weighted centroid (default) beats the binarised
+    one and is within 0.1 view px RMS of the truth (measured ~0.07 vs ~0.15 px)."""
+    views, dots = frontal
+    img = views.images[views.view_index(0, 0)]
+    tree = cKDTree(truth_view_px(views, dots))
+    rms = {}
+    for method in ("weighted", "binary"):
+        d = find_dots(img, method=method)
+        assert d.attrs["dark"] is True
+        assert len(d) >= 30
+        dist, _ = tree.query(d[["col", "row"]].to_numpy())
+        assert dist.max() < 0.4
+        rms[method] = float(np.sqrt(np.mean(dist ** 2)))
+    assert rms["weighted"] < rms["binary"]
+    assert rms["weighted"] < 0.1
+    # the default is the better method
+    default = find_dots(img)
+    assert default.attrs["method"] == "weighted"
+    # partial dots (cut by the edge of the microlens array / image) are rejected: every
+    # accepted dot is a whole dot well inside the valid area
+    r_dot = 0.5 * DIAM * 0.5 / views.step_mm  # image radius, view px
+    assert (default.area_px > 0.5 * np.pi * r_dot ** 2).all()
+
+
+def test_centroids_beside_a_dark_surround(rig):
+    """A card that ends inside the view with black around it: the flattened background
+    has a gradient near the card edge; the weighted centroid with the local (ring-plane)
+    card level stays accurate (measured ~0.15 px RMS vs ~0.32 binarised, ~0.36 with the
+    global level)."""
+    views, dots = card_views(rig, -3.0, extent=(4.1, 2.5), offset=(0.35, -0.25), seed=3)
+    img = views.images[views.view_index(0, 0)]
+    tree = cKDTree(truth_view_px(views, dots))
+    rms = {}
+    for key, kw in {"weighted": {}, "binary": {"method": "binary"},
+                    "global": {"local_level": False}}.items():
+        d = find_dots(img, **kw)
+        assert len(d) == 15  # the 5 x 3 printed dots
+        rms[key] = float(np.sqrt(np.mean(tree.query(d[["col", "row"]].to_numpy())[0] ** 2)))
+    assert rms["weighted"] < 0.2
+    assert rms["weighted"] < 0.7 * min(rms["binary"], rms["global"])
+
+
+def _check_association(cam, views, dots, result_df, xy_col=("col", "row")):
+    tree = cKDTree(truth_view_px(views, dots))
+    dist, k = tree.query(result_df[list(xy_col)].to_numpy())
+    assert dist.max() < 0.5
+    oi, oj = truth_origin(cam, dots)
+    np.testing.assert_array_equal(result_df.i.to_numpy(), dots.i.to_numpy()[k] - oi)
+    np.testing.assert_array_equal(result_df.j.to_numpy(), dots.j.to_numpy()[k] - oj)
+
+
+@pytest.mark.parametrize("case", ["frontal", "tilted", "cut"])
+def test_grid_association_matches_truth(rig, frontal, case):
+    """(i, j) of each centre-view dot equals the truth index minus the truth origin (the
+    dot nearest the sensor centre): frontal, tilted 10 deg (foreshortened) and a card
+    whose printed area ends inside the view (dots missing at the edges)."""
+    cam = rig[0]
+    if case == "frontal":
+        views, dots = frontal
+    elif case == "tilted":
+        views, dots = card_views(rig, 2.0, tilt=(4.0, 10.0), seed=2)
+    else:
+        views, dots = card_views(rig, -3.0, extent=(4.1, 2.5), offset=(0.35, -0.25), seed=3,
+                                 background=1.0)
+    d = find_dots(views.images[views.view_index(0, 0)])
+    w, h = cam.sensor.width_px, cam.sensor.height_px
+    centre = ((w - 1) / 2 - views.x0_px) / views.step_px, ((h - 1) / 2 - views.y0_px) / \
+        views.step_px
+    g = associate_grid(d[["col", "row"]].to_numpy(), image_centre_xy=centre)
+    assert len(g) == len(d)  # every detected dot was indexed
+    g = g.rename(columns={"x": "col", "y": "row"})
+    _check_association(cam, views, dots, g)
+    if case == "cut":
+        assert g.i.nunique() == 5 and g.j.nunique() == 3  # i in -2..2, j in -1..1
+
+
+def test_associate_grid_synthetic_perspective_rotation_missing():
+    """A 25 x 19 grid under a homography (keystone: the spacing varies by ~20 % across
+    the grid), rotated 20 deg, with 15 % of the dots removed and 0.1 px jitter: indices
+    recovered relative to the dot nearest the centre, i along +x, j along +y."""
+    rng = np.random.default_rng(4)
+    ii, jj = np.meshgrid(np.arange(-12, 13), np.arange(-9, 10))
+    ii, jj = ii.ravel(), jj.ravel()
+    th = np.radians(20.0)
+    rot = np.array([[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]])
+    p = np.column_stack([ii, jj]) * 12.0 @ rot.T
+    hom = np.array([[1.0, 0.02, 0.0], [0.0, 1.0, 0.0], [6e-4, 3e-4, 1.0]])
+    q = np.column_stack([p, np.ones(len(p))]) @ hom.T
+    xy = q[:, :2] / q[:, 2:] + (400.0, 300.0) + rng.normal(0, 0.1, (len(p), 2))
+    keep = rng.random(len(xy)) > 0.15
+    keep[(ii == 0) & (jj == 0)] = keep[(ii == 3) & (jj == -2)] = True
+    xy, ii, jj = xy[keep], ii[keep], jj[keep]
+    g = associate_grid(xy, image_centre_xy=(400.0, 300.0))
+    assert len(g) >= 0.97 * len(xy)
+    np.testing.assert_array_equal(g.i.to_numpy(), ii[g.dot_index.to_numpy()])
+    np.testing.assert_array_equal(g.j.to_numpy(), jj[g.dot_index.to_numpy()])
+    # an explicit origin re-bases the indices
+    k = int(np.flatnonzero((ii == 3) & (jj == -2))[0])
+    g2 = associate_grid(xy, origin_xy=tuple(xy[k] + 1.0), image_centre_xy=(400.0, 300.0))
+    np.testing.assert_array_equal(g2.i.to_numpy(), ii[g2.dot_index.to_numpy()] - 3)
+    np.testing.assert_array_equal(g2.j.to_numpy(), jj[g2.dot_index.to_numpy()] + 2)
+
+
+@pytest.mark.parametrize("z, dark", [(5.0, True), (-8.0, False)])
+def test_detect_target_all_views_same_physical_dot(rig, z, dark):
+    """Every (view, i, j) is the same physical dot: its (s, t) lies near the thin-lens
+    prediction ThinLens.object_to_lightfield of the truth dot through the view's (u, v)
+    (asserted: max within half a spacing, in fact < 0.15 spacing; RMS < 0.05 spacing).
+    Bright-dot polarity is detected; vignetted edge views are skipped, not failed."""
+    cam = rig[0]
+    views, dots = card_views(rig, z, dark=dark, seed=5)
+    out = detect_target(views, spacing_mm=SPACING, z_mm=z)
+    assert out.attrs["dark"] is dark
+    assert out.view.nunique() >= 0.8 * views.n_views
+    inner = np.flatnonzero(np.hypot(*views.offsets_px.T) <= 3.5)
+    assert set(inner) <= set(out.view)
+    assert not out.duplicated(["view", "i", "j"]).any()
+    c = views.view_index(0, 0)
+    _check_association(cam, views, dots, out[out.view == c])
+    oi, oj = truth_origin(cam, dots)
+    t = dots.set_index(["i", "j"]).loc[list(zip(out.i + oi, out.j + oj, strict=True))]
+    s_p, t_p = cam.optics.object_to_lightfield(t.x_cam_mm.to_numpy(), t.y_cam_mm.to_numpy(),
+                                               t.z_cam_mm.to_numpy(), out.u_mm.to_numpy(),
+                                               out.v_mm.to_numpy())
+    err = np.hypot(out.s_mm.to_numpy() - s_p, out.t_mm.to_numpy() - t_p)
+    spacing_st = SPACING * -cam.optics.M
+    assert err.max() < 0.5 * spacing_st
+    assert err.max() < 0.15 * spacing_st
+    assert np.sqrt(np.mean(err ** 2)) < 0.05 * spacing_st
+    np.testing.assert_allclose(out.X_mm, out.i * SPACING)
+    np.testing.assert_allclose(out.Y_mm, out.j * SPACING)
+    assert (out.Z_mm == z).all()
+    # dots move across views as the thin lens says: ds/du = 1 - 1/alpha per dot
+    a = float(cam.optics.alpha_from_z(z))
+    slopes = [np.polyfit(grp.u_mm, grp.s_mm, 1)[0] for _, grp in out.groupby(["i", "j"])
+              if len(grp) > 20]
+    assert np.median(slopes) == pytest.approx(1 - 1 / a, rel=0.15)
+
+
+def test_detect_target_errors_name_the_view(rig):
+    views, _ = card_views(rig, 0.0, extent=(1.2, 1.2), seed=6)  # a 1 x 1 "grid"
+    with pytest.raises(PlenoptrackError, match=r"view \d+ \(offset 0, 0 px\)"):
+        detect_target(views, spacing_mm=SPACING, z_mm=0.0)
+    with pytest.raises(PlenoptrackError, match="spacing"):
+        detect_target(views, spacing_mm=-1.0, z_mm=0.0)
+    with pytest.raises(PlenoptrackError, match="method"):
+        find_dots(np.zeros((20, 20)), method="nope")
+    with pytest.raises(PlenoptrackError, match="at least 4"):
+        associate_grid(np.zeros((2, 2)))
