@@ -31,7 +31,7 @@ from plenoptrack.lightfield import (
     view_offsets,
 )
 from plenoptrack.mla import MicrolensGrid
-from plenoptrack.simulate import small_camera
+from plenoptrack.simulate import ideal_grid, small_camera
 
 # ----------------------------------------------------------------------------- helpers
 
@@ -597,3 +597,13 @@ def test_sim_point_source_views_follow_thin_lens_and_refocus(cam, sim):
     E = refocus(v, z_mm=xyz[2])
     rr, cc = centroid(E, (rp, cp), half=8)
     assert np.hypot(rr - rp, cc - cp) * v.step_mm < 0.05 * pitch
+
+
+def test_views_beyond_the_micro_image_are_refused():
+    cam = small_camera(width_px=200, height_px=160)
+    grid = ideal_grid(cam)
+    raw = np.ones(grid.image_shape, np.float32)
+    lf = decode(raw, grid, samples1d=15)  # reaches 7.07 px; cell radius 7.02 px: allowed
+    assert lf.samples.shape[0] == len(view_offsets(15))
+    with pytest.raises(PlenoptrackError, match="neighbouring lenses"):
+        decode(raw, grid, samples1d=17)

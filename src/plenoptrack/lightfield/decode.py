@@ -298,6 +298,13 @@ def decode(
             else np.asarray(offsets_px, dtype=float).reshape(-1, 2))
     if len(offs) == 0 or not np.isfinite(offs).all():
         raise PlenoptrackError("view offsets must be a non-empty array of finite numbers")
+    reach = float(np.hypot(offs[:, 0], offs[:, 1]).max())
+    if reach > grid.radius_px + 0.5:
+        raise PlenoptrackError(
+            f"views reach {reach:.2f} px from the micro-image centres but a micro-image cell "
+            f"has a radius of {grid.radius_px:.2f} px: those samples would come from the "
+            f"neighbouring lenses (use a smaller samples1d / offsets)"
+        )
     img = raw_arr
     meta: dict[str, Any] = {"raw": None if raw_path is None else str(raw_path)}
     if dark is not None:
