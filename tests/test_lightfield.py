@@ -511,20 +511,13 @@ def test_cli_errors(cli_files, args, fragment):
 
 
 def sim_grid(camera):
-    """MicrolensGrid from the simulator's ground-truth micro-image centres (no calibration):
-    the affine lattice is fitted exactly to the (i, j) -> (x_px, y_px) table."""
+    """The simulator's ground-truth grid (no calibration), checked against its table."""
     from plenoptrack.simulate import micro_image_centres
 
     mc = micro_image_centres(camera)
     mc = mc[mc["inside"]]
-    ij = mc[["i", "j"]].to_numpy()
-    xy = mc[["x_px", "y_px"]].to_numpy()
-    coef, *_ = np.linalg.lstsq(np.column_stack([np.ones(len(ij)), ij]), xy, rcond=None)
-    g = MicrolensGrid(layout=camera.microlens_array.layout,
-                      image_shape=(camera.sensor.height_px, camera.sensor.width_px),
-                      origin_px=coef[0], basis_px=coef[1:], indices=ij, measured_px=xy,
-                      brightness=np.ones(len(ij)), camera=camera)
-    np.testing.assert_allclose(g.centres_px, xy, atol=1e-9)
+    g = ideal_grid(camera)
+    np.testing.assert_allclose(g.centres_px, mc[["x_px", "y_px"]], atol=1e-9)
     np.testing.assert_allclose(g.lens_positions_mm(), mc[["s_mm", "t_mm"]], atol=1e-12)
     return g
 

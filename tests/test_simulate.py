@@ -98,19 +98,25 @@ def white():
     return render(CAM, White(), noise=False)
 
 
+def micro_image_centroids(img, centres):
+    """Intensity centroids (x, y) and sums of the pixels within 7 px of each centre."""
+    h, w = img.shape
+    yy, xx = np.mgrid[0:h, 0:w]
+    pix = np.column_stack([xx.ravel(), yy.ravel()])
+    d, k = cKDTree(centres[["x_px", "y_px"]].to_numpy()).query(pix)
+    keep = d < 7.0
+    wt = img.ravel()[keep]
+    sw = np.bincount(k[keep], weights=wt, minlength=len(centres))
+    cx = np.bincount(k[keep], weights=wt * pix[keep, 0], minlength=len(centres)) / sw
+    cy = np.bincount(k[keep], weights=wt * pix[keep, 1], minlength=len(centres)) / sw
+    return cx, cy, sw
+
+
 def test_white_centroids_at_scaled_lens_centres(white):
     img = white.image.astype(float)
     c = micro_image_centres(CAM)
     c = c[c.inside].reset_index(drop=True)
-    h, w = img.shape
-    yy, xx = np.mgrid[0:h, 0:w]
-    pix = np.column_stack([xx.ravel(), yy.ravel()])
-    d, k = cKDTree(c[["x_px", "y_px"]].to_numpy()).query(pix)
-    keep = d < 7.0
-    wt = img.ravel()[keep]
-    sw = np.bincount(k[keep], weights=wt, minlength=len(c))
-    cx = np.bincount(k[keep], weights=wt * pix[keep, 0], minlength=len(c)) / sw
-    cy = np.bincount(k[keep], weights=wt * pix[keep, 1], minlength=len(c)) / sw
+    cx, cy, _ = micro_image_centroids(img, c)
     err = np.hypot(cx - c.x_px, cy - c.y_px)
     assert np.max(err) < 0.05, np.max(err)
 
@@ -145,14 +151,7 @@ def test_rect_rotated_white_centroids():
     img = render(cam, White(), noise=False).image.astype(float)
     c = micro_image_centres(cam)
     c = c[c.inside].reset_index(drop=True)
-    yy, xx = np.mgrid[0:240, 0:300]
-    pix = np.column_stack([xx.ravel(), yy.ravel()])
-    d, k = cKDTree(c[["x_px", "y_px"]].to_numpy()).query(pix)
-    keep = d < 7.0
-    wt = img.ravel()[keep]
-    sw = np.bincount(k[keep], weights=wt, minlength=len(c))
-    cx = np.bincount(k[keep], weights=wt * pix[keep, 0], minlength=len(c)) / sw
-    cy = np.bincount(k[keep], weights=wt * pix[keep, 1], minlength=len(c)) / sw
+    cx, cy, sw = micro_image_centroids(img, c)
     assert np.max(np.hypot(cx - c.x_px, cy - c.y_px)) < 0.05
     # rectangular cell: lit fraction pi r^2 / p^2
     p_px = cam.microlens_array.pitch_mm * cam.micro_image_scale / 0.0055

@@ -14,8 +14,7 @@ from scipy.spatial import cKDTree
 
 from plenoptrack.errors import PlenoptrackError
 from plenoptrack.lightfield import decode, perspective_views
-from plenoptrack.mla import MicrolensGrid
-from plenoptrack.simulate import DotCard, White, micro_image_centres, render, small_camera
+from plenoptrack.simulate import DotCard, White, ideal_grid, render, small_camera
 from plenoptrack.targets import associate_grid, detect_target, find_dots
 
 SPACING, DIAM = 0.8, 0.4
@@ -24,14 +23,7 @@ SPACING, DIAM = 0.8, 0.4
 @pytest.fixture(scope="module")
 def rig():
     cam = small_camera(width_px=640, height_px=480)
-    mc = micro_image_centres(cam)
-    ij = mc[["i", "j"]].to_numpy()
-    xy = mc[["x_px", "y_px"]].to_numpy()
-    coef, *_ = np.linalg.lstsq(np.column_stack([np.ones(len(ij)), ij]), xy, rcond=None)
-    g = MicrolensGrid(layout=cam.microlens_array.layout,
-                      image_shape=(cam.sensor.height_px, cam.sensor.width_px),
-                      origin_px=coef[0], basis_px=coef[1:], indices=ij, measured_px=xy,
-                      brightness=np.ones(len(ij)), camera=cam)
+    g = ideal_grid(cam)
     white = render(cam, White(), noise=False, rays_per_pixel=16).image
     return cam, g, white
 

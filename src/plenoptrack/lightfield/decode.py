@@ -108,8 +108,33 @@ def sample_image(image: np.ndarray, centres_px: np.ndarray,
     return out
 
 
+class ViewGeometry:
+    """What a set of views shares, whatever their sampling: the grid, the optics and
+    the views' pixel offsets. Mixed into :class:`LightField` and ``Views``, which define
+    ``grid``, ``camera`` and ``offsets_px``."""
+
+    grid: MicrolensGrid
+    camera: Camera | None
+    offsets_px: np.ndarray
+
+    def require_camera(self) -> Camera:
+        """The camera, or the grid's clear error when there is none."""
+        if self.camera is not None:
+            return self.camera
+        return self.grid.require_camera()
+
+    @property
+    def uv_mm(self) -> np.ndarray:
+        """``(u, v)`` of each view on the main-lens aperture plane, mm, shape (n_views, 2).
+
+        ``(u, v) = -(du_px, dv_px) * p_p * l_i / f_mu`` (the micro-image is an inverted
+        image of the aperture).
+        """
+        return -self.offsets_px * self.require_camera().uv_per_pixel_mm
+
+
 @dataclass
-class LightField:
+class LightField(ViewGeometry):
     """Native light-field samples of one raw frame.
 
     Attributes
@@ -152,22 +177,6 @@ class LightField:
     def valid(self) -> np.ndarray:
         """Boolean mask ``(n_views, n_lenses)`` of usable samples (not NaN)."""
         return np.isfinite(self.samples)
-
-    def require_camera(self) -> Camera:
-        """The camera, or the grid's clear error when there is none."""
-        if self.camera is not None:
-            return self.camera
-        return self.grid.require_camera()
-
-    @property
-    def uv_mm(self) -> np.ndarray:
-        """``(u, v)`` of each view on the main-lens aperture plane, mm, shape (n_views, 2).
-
-        ``(u, v) = -(du_px, dv_px) * p_p * l_i / f_mu`` (the micro-image is an inverted
-        image of the aperture).
-        """
-        cam = self.require_camera()
-        return -self.offsets_px * cam.uv_per_pixel_mm
 
     @property
     def st_mm(self) -> np.ndarray:

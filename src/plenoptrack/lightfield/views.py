@@ -28,7 +28,7 @@ from numba import njit, prange
 
 from plenoptrack.camera import Camera
 from plenoptrack.errors import PlenoptrackError
-from plenoptrack.lightfield.decode import LightField, _grid_with_camera
+from plenoptrack.lightfield.decode import LightField, ViewGeometry, _grid_with_camera
 from plenoptrack.mla.grid import MicrolensGrid
 
 
@@ -190,7 +190,7 @@ class Resampler:
 
 
 @dataclass
-class Views:
+class Views(ViewGeometry):
     """Perspective views on a square, sensor-aligned grid.
 
     Attributes
@@ -228,16 +228,6 @@ class Views:
     def shape(self) -> tuple[int, int]:
         """``(n_rows, n_cols)`` of each view."""
         return int(self.images.shape[1]), int(self.images.shape[2])
-
-    def require_camera(self) -> Camera:
-        if self.camera is not None:
-            return self.camera
-        return self.grid.require_camera()
-
-    @property
-    def uv_mm(self) -> np.ndarray:
-        """``(u, v)`` of each view, mm, shape (n_views, 2): ``-(du, dv) p_p l_i / f_mu``."""
-        return -self.offsets_px * self.require_camera().uv_per_pixel_mm
 
     def _mm_per_px(self) -> float:
         cam = self.require_camera()
