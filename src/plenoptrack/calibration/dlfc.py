@@ -15,56 +15,30 @@ microlens plane (see docs/conventions.md).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any, ClassVar
 
 import numpy as np
-from scipy.optimize import least_squares
 
+from plenoptrack.calibration.model import LightFieldModel
 from plenoptrack.calibration.polynomial import Polynomial
 from plenoptrack.errors import PlenoptrackError
 
 
 @dataclass
-class Triangulation:
-    """Result of triangulating one point from its observations in many views.
+class DLFC(LightFieldModel):
+    """``(s, t) = P(X, Y, Z, u, v)`` (seed Eq. 7), a :class:`Polynomial` with 5 inputs.
 
     Attributes
     ----------
-    xyz : ndarray, shape (3,)
-        ``(X, Y, Z)`` mm.
-    cov : ndarray, shape (3, 3)
-        Covariance of ``xyz`` (mm^2) from the Gauss-Newton normal matrix scaled by the
-        residual variance of the kept views.
-    residuals : ndarray, shape (n, 2)
-        ``(s, t)`` discrepancy (calculated - measured) of every input view, mm.
-    used : ndarray of bool, shape (n,)
-        Views kept after outlier rejection.
-    rms : float
-        RMS discrepancy of the kept views (per coordinate), mm.
-    converged : bool
+    poly : Polynomial
+        5 inputs ``(X, Y, Z, u, v)`` mm -> 2 outputs ``(s, t)`` mm.
+    volume : (3, 2) ndarray
+        Calibrated X, Y, Z ranges, mm (triangulation starts inside it).
     """
 
-    xyz: np.ndarray
-    cov: np.ndarray
-    residuals: np.ndarray
-    used: np.ndarray
-    rms: float
-    converged: bool
-
-    @property
-    def n_views(self) -> int:
-        return int(self.used.sum())
-
-    @property
-    def sigma(self) -> np.ndarray:
-        """Standard deviations of X, Y, Z, mm."""
-        return np.sqrt(np.clip(np.diag(self.cov), 0, None))
-
-
-@dataclass
-class DLFC:
-    """``(s, t) = P(X, Y, Z, u, v)`` (seed Eq. 7), a :class:`Polynomial` with 5 inputs."""
-
+    method: ClassVar[str] = "dlfc"
     poly: Polynomial
+    volume: np.ndarray
 
     @classmethod
     def fit(cls, xyz: np.ndarray, uv: np.ndarray, st: np.ndarray, order: int = 3) -> DLFC:
@@ -95,7 +69,8 @@ class DLFC:
                 f"over-determined in Z (seed Appendix B)"
             )
         x = np.column_stack([xyz, np.asarray(uv, dtype=float)])
-        return cls(Polynomial.fit(x, np.asarray(st, dtype=float), order, what="DLFC"))
+        poly = Polynomial.fit(x, np.asarray(st, dtype=float), order, what="DLFC")
+        return cls(poly, np.column_stack([xyz.min(axis=0), xyz.max(axis=0)]))
 
     @property
     def order(self) -> int:
@@ -113,73 +88,28 @@ class DLFC:
         x = np.column_stack([np.broadcast_to(xyz, (n, 3)), np.broadcast_to(uv, (n, 2))])
         return self.poly(x)
 
-    def triangulate(
-        self,
-        uv: np.ndarray,
-        st: np.ndarray,
-        *,
-        x0: np.ndarray | None = None,
-        reject: bool = True,
-        k_sigma: float = 3.0,
-        floor_mm: float = 1e-3,
-        min_views: int = 3,
-    ) -> Triangulation:
-        """Solve ``P(X, Y, Z, u, v) = (s_m, t_m)`` for one point (seed Table 14).
+    def jacobian(self, xyz: np.ndarray, uv: np.ndarray) -> np.ndarray:
+        """Analytic ``d(s, t) / d(X, Y, Z)``, shape ``(N, 2, 3)``."""
+        xyz = np.atleast_2d(np.asarray(xyz, dtype=float))
+        uv = np.atleast_2d(np.asarray(uv, dtype=float))
+        n = max(len(xyz), len(uv))
+        x = np.column_stack([np.broadcast_to(xyz, (n, 3)), np.broadcast_to(uv, (n, 2))])
+        return self.poly.evaluate(x, jacobian=3)[1]
 
-        Parameters
-        ----------
-        uv : (n, 2) aperture coordinates of the views, mm.
-        st : (n, 2) measured microlens-plane positions in those views, mm.
-        x0 : (3,) initial guess; default the centre of the calibrated volume.
-        reject : bool
-            Iteratively drop the view with the largest discrepancy while it exceeds
-            ``max(k_sigma * robust sigma, floor_mm)`` (robust sigma from the median
-            absolute deviation of the discrepancy norms), keeping ``min_views``.
-        """
-        uv = np.asarray(uv, dtype=float).reshape(-1, 2)
-        st = np.asarray(st, dtype=float).reshape(-1, 2)
-        n = len(uv)
-        if n < 2:
-            raise PlenoptrackError(f"triangulation needs at least 2 views, got {n}")
-        used = np.ones(n, dtype=bool)
-        xyz = self.poly.in_centre[:3].copy() if x0 is None else np.asarray(x0, float).copy()
-        converged = False
-        while True:
-            xyz, converged = self._solve(uv[used], st[used], xyz)
-            res = self.project(xyz, uv) - st
-            if not reject or used.sum() <= max(min_views, 2):
-                break
-            norm = np.hypot(res[:, 0], res[:, 1])
-            nu = norm[used]
-            sigma = 1.4826 * np.median(np.abs(nu - np.median(nu)))
-            limit = max(k_sigma * max(sigma, np.median(nu)), floor_mm)
-            worst = np.flatnonzero(used)[np.argmax(nu)]
-            if norm[worst] <= limit:
-                break
-            used[worst] = False
-        r_used = res[used]
-        dof = max(2 * used.sum() - 3, 1)
-        s2 = float((r_used**2).sum() / dof)
-        jac = self._jac(uv[used], xyz)
-        try:
-            cov = s2 * np.linalg.inv(jac.T @ jac)
-        except np.linalg.LinAlgError:
-            cov = np.full((3, 3), np.inf)
-        return Triangulation(xyz, cov, res, used, float(np.sqrt(np.mean(r_used**2))),
-                             converged)
+    def project_and_jacobian(self, xyz: np.ndarray, uv: np.ndarray
+                             ) -> tuple[np.ndarray, np.ndarray]:
+        xyz = np.atleast_2d(np.asarray(xyz, dtype=float))
+        uv = np.atleast_2d(np.asarray(uv, dtype=float))
+        n = max(len(xyz), len(uv))
+        x = np.column_stack([np.broadcast_to(xyz, (n, 3)), np.broadcast_to(uv, (n, 2))])
+        return self.poly.evaluate(x, jacobian=3)
 
-    def _jac(self, uv: np.ndarray, xyz: np.ndarray) -> np.ndarray:
-        x = np.column_stack([np.broadcast_to(xyz, (len(uv), 3)), uv])
-        j = self.poly.jacobian(x, wrt=[0, 1, 2])  # (n, 2, 3)
-        return j.reshape(-1, 3)
+    def _params(self) -> dict[str, Any]:
+        return {"polynomial": self.poly.to_dict()}
 
-    def _solve(self, uv: np.ndarray, st: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, bool]:
-        target = st.reshape(-1)
-
-        def fun(p):
-            x = np.column_stack([np.broadcast_to(p, (len(uv), 3)), uv])
-            return self.poly(x).reshape(-1) - target
-
-        sol = least_squares(fun, x0, jac=lambda p: self._jac(uv, p), method="lm",
-                            xtol=1e-12, ftol=1e-12)
-        return sol.x, bool(sol.success)
+    @classmethod
+    def _from_params(cls, d: dict[str, Any], volume: np.ndarray) -> DLFC:
+        poly = Polynomial.from_dict(d["polynomial"])
+        if poly.n_in != 5 or poly.coef.shape[1] != 2:
+            raise PlenoptrackError("a DLFC polynomial maps 5 inputs to 2 outputs")
+        return cls(poly, volume)

@@ -15,8 +15,50 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from numba import njit, prange
 
 from plenoptrack.errors import PlenoptrackError
+
+
+@njit(cache=True, parallel=True)
+def _eval_jac(q, exps, coef, inv_scale, n_jac):  # pragma: no cover - numba
+    """Values (N, n_out) and d out / d in[:n_jac] (N, n_out, n_jac) of a polynomial at
+    normalised inputs ``q`` (N, n_in); ``inv_scale`` converts the derivatives back to
+    physical input units."""
+    n, n_in = q.shape
+    n_terms, n_out = coef.shape
+    order = 0
+    for k in range(n_terms):
+        d = 0
+        for m in range(n_in):
+            d += exps[k, m]
+        order = max(order, d)
+    val = np.zeros((n, n_out))
+    jac = np.zeros((n, n_out, n_jac))
+    for r in prange(n):
+        pw = np.empty((n_in, order + 1))
+        for m in range(n_in):
+            pw[m, 0] = 1.0
+            for e in range(1, order + 1):
+                pw[m, e] = pw[m, e - 1] * q[r, m]
+        for k in range(n_terms):
+            mono = 1.0
+            for m in range(n_in):
+                mono *= pw[m, exps[k, m]]
+            for o in range(n_out):
+                val[r, o] += mono * coef[k, o]
+            if n_jac > 0:
+                for c in range(n_jac):
+                    e = exps[k, c]
+                    if e == 0:
+                        continue
+                    dm = e * pw[c, e - 1] * inv_scale[c]
+                    for m in range(n_in):
+                        if m != c:
+                            dm *= pw[m, exps[k, m]]
+                    for o in range(n_out):
+                        jac[r, o, c] += dm * coef[k, o]
+    return val, jac
 
 
 def exponents(n_in: int, order: int) -> np.ndarray:
@@ -94,23 +136,22 @@ class Polynomial:
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         """Evaluate at inputs (N, n_in) -> (N, n_out)."""
-        return self.design(x) @ self.coef
+        return self.evaluate(x, jacobian=False)[0]
+
+    def evaluate(self, x: np.ndarray, jacobian: bool | int = True
+                 ) -> tuple[np.ndarray, np.ndarray]:
+        """Values (N, n_out) and analytic derivatives d out / d in (N, n_out, k; physical
+        units) in one pass (numba). ``jacobian``: True for all inputs, False for none, or
+        an int k for the first k inputs."""
+        q = np.ascontiguousarray(self.normalise(np.atleast_2d(x)))
+        k = self.n_in if jacobian is True else int(jacobian)
+        return _eval_jac(q, self.exps, np.ascontiguousarray(self.coef, dtype=float),
+                         1.0 / self.in_scale, k)
 
     def jacobian(self, x: np.ndarray, wrt: list[int] | None = None) -> np.ndarray:
         """Analytic derivatives d out / d in, shape (N, n_out, len(wrt)), physical units."""
-        q = self.normalise(np.atleast_2d(x))
-        wrt = list(range(self.n_in)) if wrt is None else list(wrt)
-        pw = _powers(q, self.order)
-        n = q.shape[0]
-        jac = np.empty((n, self.coef.shape[1], len(wrt)))
-        for c, k in enumerate(wrt):
-            e = self.exps[:, k]
-            d = np.ones((n, self.n_terms)) * e  # derivative factor
-            for m in range(self.n_in):
-                em = self.exps[:, m] - (m == k)
-                d *= pw[np.maximum(em, 0), :, m].T
-            jac[:, :, c] = (d @ self.coef) / self.in_scale[k]
-        return jac
+        jac = self.evaluate(x, jacobian=True)[1]
+        return jac if wrt is None else jac[:, :, list(wrt)]
 
     @classmethod
     def fit(cls, x: np.ndarray, y: np.ndarray, order: int, *, what: str = "mapping",

@@ -1,0 +1,367 @@
+"""One interface for the three volumetric calibrations, and triangulation over it.
+
+Every calibration method (thin lens, Volumetric Dewarping, DLFC) is a
+:class:`LightFieldModel`: it maps an object point seen through an aperture point to the
+microlens plane, ``(s, t) = project((X, Y, Z), (u, v))``, and everything else --
+light field -> object (triangulation with outlier rejection, seed Table 14), covariance,
+saving and loading -- is done once, here, on top of ``project`` and its Jacobian.
+
+Coordinates: ``X, Y, Z`` mm in the target (world) frame of DESIGN.md (X with image
+columns, Y with image rows, Z away from the camera, Z = manifest depth); ``u, v`` mm on
+the main-lens aperture plane; ``s, t`` mm on the microlens plane (docs/conventions.md).
+
+Triangulation is batched: ``P`` points with up to ``V`` observations each are solved
+together by a vectorised Levenberg-Marquardt (3 unknowns per point, analytic or
+central-difference Jacobian), so thousands of particles cost milliseconds, not seconds.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+import numpy as np
+
+from plenoptrack.errors import PlenoptrackError
+
+__all__ = ["BatchTriangulation", "LightFieldModel", "Triangulation"]
+
+
+@dataclass
+class Triangulation:
+    """Result of triangulating one point from its observations in many views.
+
+    Attributes
+    ----------
+    xyz : ndarray, shape (3,)
+        ``(X, Y, Z)`` mm.
+    cov : ndarray, shape (3, 3)
+        Covariance of ``xyz`` (mm^2) from the Gauss-Newton normal matrix scaled by the
+        residual variance of the kept views.
+    residuals : ndarray, shape (n, 2)
+        ``(s, t)`` discrepancy (calculated - measured) of every input view, mm.
+    used : ndarray of bool, shape (n,)
+        Views kept after outlier rejection.
+    rms : float
+        RMS discrepancy of the kept views (per coordinate), mm.
+    converged : bool
+    """
+
+    xyz: np.ndarray
+    cov: np.ndarray
+    residuals: np.ndarray
+    used: np.ndarray
+    rms: float
+    converged: bool
+
+    @property
+    def n_views(self) -> int:
+        return int(self.used.sum())
+
+    @property
+    def sigma(self) -> np.ndarray:
+        """Standard deviations of X, Y, Z, mm."""
+        return np.sqrt(np.clip(np.diag(self.cov), 0, None))
+
+
+@dataclass
+class BatchTriangulation:
+    """Triangulation of ``P`` points with up to ``V`` observations each.
+
+    Attributes
+    ----------
+    xyz : (P, 3) mm.
+    cov : (P, 3, 3) mm^2.
+    residuals : (P, V, 2) calculated - measured ``(s, t)``, mm (NaN where no observation).
+    used : (P, V) bool, observations kept after outlier rejection.
+    rms : (P,) RMS discrepancy of the kept observations, per coordinate, mm.
+    converged : (P,) bool.
+    """
+
+    xyz: np.ndarray
+    cov: np.ndarray
+    residuals: np.ndarray
+    used: np.ndarray
+    rms: np.ndarray
+    converged: np.ndarray
+
+    @property
+    def n_views(self) -> np.ndarray:
+        return self.used.sum(axis=1)
+
+    @property
+    def sigma(self) -> np.ndarray:
+        """(P, 3) standard deviations of X, Y, Z, mm."""
+        return np.sqrt(np.clip(np.diagonal(self.cov, axis1=1, axis2=2), 0, None))
+
+    def __len__(self) -> int:
+        return len(self.xyz)
+
+    def __getitem__(self, k: int) -> Triangulation:
+        ok = np.isfinite(self.residuals[k, :, 0])
+        return Triangulation(self.xyz[k], self.cov[k], self.residuals[k][ok], self.used[k][ok],
+                             float(self.rms[k]), bool(self.converged[k]))
+
+
+class LightFieldModel(ABC):
+    """A volumetric calibration: ``(s, t) = project((X, Y, Z), (u, v))``.
+
+    Subclasses implement :meth:`project`, :meth:`_params` / :meth:`_from_params`
+    (serialisation of their own parameters) and may override :meth:`jacobian`
+    (default: central differences) and :meth:`initial_guess`. They set ``method`` and
+    ``volume`` (the ``(3, 2)`` min/max of the calibrated X, Y, Z, mm).
+    """
+
+    method: ClassVar[str] = ""
+    #: (3, 2) [[Xmin, Xmax], [Ymin, Ymax], [Zmin, Zmax]] of the calibration data, mm
+    volume: np.ndarray
+
+    # ------------------------------------------------------------------ mapping
+    @abstractmethod
+    def project(self, xyz: np.ndarray, uv: np.ndarray) -> np.ndarray:
+        """Object points ``(N, 3)`` seen through aperture points ``(N, 2)`` -> ``(s, t)``
+        ``(N, 2)``, mm (either input may have one row; it is broadcast)."""
+
+    def jacobian(self, xyz: np.ndarray, uv: np.ndarray) -> np.ndarray:
+        """``d(s, t) / d(X, Y, Z)``, shape ``(N, 2, 3)`` (central differences)."""
+        xyz = np.atleast_2d(np.asarray(xyz, dtype=float))
+        uv = np.atleast_2d(np.asarray(uv, dtype=float))
+        n = max(len(xyz), len(uv))
+        xyz = np.broadcast_to(xyz, (n, 3))
+        h = 1e-4 * np.maximum(np.ptp(self.volume, axis=1), 1.0)
+        out = np.empty((n, 2, 3))
+        for k in range(3):
+            d = np.zeros(3)
+            d[k] = h[k]
+            out[:, :, k] = (self.project(xyz + d, uv) - self.project(xyz - d, uv)) / (2 * h[k])
+        return out
+
+    def project_and_jacobian(self, xyz: np.ndarray, uv: np.ndarray
+                             ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`project` and :meth:`jacobian` together (override when one pass does both)."""
+        return self.project(xyz, uv), self.jacobian(xyz, uv)
+
+    def initial_guess(self, uv: np.ndarray, st: np.ndarray, mask: np.ndarray) -> np.ndarray:
+        """Starting points ``(P, 3)`` for triangulation from observations ``(P, V, 2)``.
+
+        Depth search: at 9 depths across the calibrated Z range the in-plane position is
+        solved by two Gauss-Newton steps with Z held, and the depth with the smallest
+        discrepancy wins. Robust for any smooth model; at most 12 observations per point,
+        spread over its views, are used for the search.
+        """
+        p, v = mask.shape
+        if v > 12:  # a spread subset: the first 12 valid observations in a strided order
+            order = np.argsort(np.arange(v) % max(v // 12, 1), kind="stable")
+            rank = np.cumsum(mask[:, order], axis=1)
+            keep = np.zeros_like(mask)
+            keep[:, order] = mask[:, order] & (rank <= 12)
+            cols = np.flatnonzero(keep.any(axis=0))
+            uv, st, mask = uv[:, cols], st[:, cols], keep[:, cols]
+        zs = np.linspace(self.volume[2, 0], self.volume[2, 1], 9)
+        centre = self.volume.mean(axis=1)
+        best = np.tile(centre, (p, 1))
+        best_cost = np.full(p, np.inf)
+        for z in zs:
+            x = np.tile(centre, (p, 1))
+            x[:, 2] = z
+            for _ in range(2):
+                r, j = self._residual_and_jac(x, uv, st, mask)
+                jxy = j[..., :2]
+                a = np.einsum("pvik,pvil->pkl", jxy, jxy) + 1e-12 * np.eye(2)
+                g = np.einsum("pvik,pvi->pk", jxy, r)
+                x[:, :2] -= _solve(a, g)
+            r = self._residuals(x, uv, st, mask)
+            cost = (r**2).sum(axis=(1, 2))
+            better = cost < best_cost
+            best[better], best_cost[better] = x[better], cost[better]
+        return best
+
+    # ------------------------------------------------------------ triangulation
+    def _residuals(self, x, uv, st, mask):
+        p, v = mask.shape
+        calc = self.project(np.repeat(x, v, axis=0), uv.reshape(-1, 2)).reshape(p, v, 2)
+        return np.where(mask[..., None], calc - st, 0.0)
+
+    def _residual_and_jac(self, x, uv, st, mask):
+        p, v = mask.shape
+        xr = np.repeat(x, v, axis=0)
+        uvr = uv.reshape(-1, 2)
+        calc, jac = self.project_and_jacobian(xr, uvr)
+        r = np.where(mask[..., None], calc.reshape(p, v, 2) - st, 0.0)
+        j = jac.reshape(p, v, 2, 3) * mask[..., None, None]
+        return r, j
+
+    def _lm(self, x, uv, st, mask, max_iter=50, tol=1e-10):
+        """Vectorised Levenberg-Marquardt over points (rows of ``x``)."""
+        x = x.copy()
+        p = len(x)
+        lam = np.full(p, 1e-3)
+        r, j = self._residual_and_jac(x, uv, st, mask)
+        cost = (r**2).sum(axis=(1, 2))
+        active = np.ones(p, dtype=bool)
+        converged = np.zeros(p, dtype=bool)
+        scale = np.maximum(np.ptp(self.volume, axis=1), 1e-6)
+        for _ in range(max_iter):
+            if not active.any():
+                break
+            ia = np.flatnonzero(active)
+            ja, ra = j[ia], r[ia]
+            a = np.einsum("pvik,pvil->pkl", ja, ja)
+            g = np.einsum("pvik,pvi->pk", ja, ra)
+            damp = lam[ia, None] * np.maximum(np.diagonal(a, axis1=1, axis2=2), 1e-12)
+            step = -_solve(a + damp[:, :, None] * np.eye(3), g)
+            xn = x[ia] + step
+            rn, jn = self._residual_and_jac(xn, uv[ia], st[ia], mask[ia])
+            cn = (rn**2).sum(axis=(1, 2))
+            good = np.isfinite(cn) & (cn <= cost[ia])
+            gi = ia[good]
+            x[gi], r[gi], j[gi], cost[gi] = xn[good], rn[good], jn[good], cn[good]
+            lam[gi] = np.maximum(lam[gi] / 10, 1e-12)
+            bi = ia[~good]
+            lam[bi] *= 10
+            small = np.all(np.abs(step) <= tol * scale + 1e-14, axis=1)
+            done = (good & small) | (lam[ia] > 1e12)
+            converged[ia[good & small]] = True
+            converged[ia[~good & (lam[ia] > 1e12)]] = True  # cannot improve: at a minimum
+            active[ia[done]] = False
+        return x, converged
+
+    def triangulate_many(
+        self,
+        uv: np.ndarray,
+        st: np.ndarray,
+        mask: np.ndarray | None = None,
+        *,
+        x0: np.ndarray | None = None,
+        reject: bool = True,
+        k_sigma: float = 3.0,
+        floor_mm: float = 1e-3,
+        min_views: int = 3,
+    ) -> BatchTriangulation:
+        """Triangulate ``P`` points at once (seed Table 14).
+
+        Parameters
+        ----------
+        uv, st : (P, V, 2)
+            Aperture coordinates of the views and the measured microlens-plane positions,
+            mm. Rows of unequal length are padded; padding is excluded by ``mask`` (or by
+            NaN in ``st`` when ``mask`` is None).
+        mask : (P, V) bool, optional
+            Which observations exist.
+        x0 : (P, 3), optional
+            Starting points; default :meth:`initial_guess`.
+        reject : bool
+            Seed Table 14: while the largest discrepancy of a point exceeds
+            ``max(k_sigma * s, floor_mm)`` -- ``s`` a robust scale of its discrepancy norms,
+            ``max(1.4826 MAD, median)`` -- drop that observation and solve again, keeping at
+            least ``min_views``.
+
+        Returns
+        -------
+        BatchTriangulation
+        """
+        uv = np.asarray(uv, dtype=float)
+        st = np.asarray(st, dtype=float)
+        if uv.ndim == 2:
+            uv, st = uv[None], st[None]
+            mask = None if mask is None else np.asarray(mask)[None]
+        if uv.shape != st.shape or uv.shape[-1] != 2:
+            raise PlenoptrackError(f"uv {uv.shape} and st {st.shape} must both be (P, V, 2)")
+        if mask is None:
+            mask = np.isfinite(st).all(axis=-1) & np.isfinite(uv).all(axis=-1)
+        mask = np.asarray(mask, dtype=bool).copy()
+        observed = mask.copy()
+        p, v = mask.shape
+        if p == 0:
+            return BatchTriangulation(np.zeros((0, 3)), np.zeros((0, 3, 3)), np.zeros((0, v, 2)),
+                                      np.zeros((0, v), bool), np.zeros(0), np.zeros(0, bool))
+        if (mask.sum(axis=1) < 2).any():
+            raise PlenoptrackError("triangulation needs at least 2 views per point")
+        uv = np.where(mask[..., None], uv, 0.0)
+        st = np.where(mask[..., None], st, 0.0)
+        x = self.initial_guess(uv, st, mask) if x0 is None else np.array(x0, float).reshape(p, 3)
+        x, conv = self._lm(x, uv, st, mask)
+        todo = np.ones(p, dtype=bool) if reject else np.zeros(p, dtype=bool)
+        while todo.any():
+            r = self._residuals(x, uv, st, mask)
+            norm = np.where(mask, np.hypot(r[..., 0], r[..., 1]), np.nan)
+            med = np.nanmedian(norm, axis=1)
+            mad = 1.4826 * np.nanmedian(np.abs(norm - med[:, None]), axis=1)
+            limit = np.maximum(k_sigma * np.maximum(mad, med), floor_mm)
+            worst = np.nanargmax(np.where(mask, norm, -1.0), axis=1)
+            wn = norm[np.arange(p), worst]
+            drop = todo & (wn > limit) & (mask.sum(axis=1) > max(min_views, 2))
+            if not drop.any():
+                break
+            idx = np.flatnonzero(drop)
+            mask[idx, worst[idx]] = False
+            x[idx], conv[idx] = self._lm(x[idx], uv[idx], st[idx], mask[idx])
+            todo = drop
+        r, j = self._residual_and_jac(x, uv, st, mask)
+        n = mask.sum(axis=1)
+        dof = np.maximum(2 * n - 3, 1)
+        s2 = (r**2).sum(axis=(1, 2)) / dof
+        a = np.einsum("pvik,pvil->pkl", j, j)
+        cov = np.full((p, 3, 3), np.inf)
+        ok = np.abs(np.linalg.det(a)) > 1e-300
+        cov[ok] = s2[ok, None, None] * np.linalg.inv(a[ok])
+        calc = self.project(np.repeat(x, v, axis=0), uv.reshape(-1, 2)).reshape(p, v, 2)
+        res = np.where(observed[..., None], calc - st, np.nan)
+        rms = np.sqrt((r**2).sum(axis=(1, 2)) / np.maximum(2 * n, 1))
+        return BatchTriangulation(x, cov, res, mask, rms, conv)
+
+    def triangulate(self, uv: np.ndarray, st: np.ndarray, **kw) -> Triangulation:
+        """Triangulate one point from ``(n, 2)`` aperture and microlens-plane coordinates
+        (mm); keywords as :meth:`triangulate_many`."""
+        uv = np.asarray(uv, dtype=float).reshape(-1, 2)
+        st = np.asarray(st, dtype=float).reshape(-1, 2)
+        if len(uv) < 2:
+            raise PlenoptrackError(f"triangulation needs at least 2 views, got {len(uv)}")
+        if "x0" in kw and kw["x0"] is not None:
+            kw["x0"] = np.asarray(kw["x0"], float).reshape(1, 3)
+        b = self.triangulate_many(uv[None], st[None], **kw)
+        return Triangulation(b.xyz[0], b.cov[0], b.residuals[0], b.used[0], float(b.rms[0]),
+                             bool(b.converged[0]))
+
+    # --------------------------------------------------------------- serialise
+    @abstractmethod
+    def _params(self) -> dict[str, Any]:
+        """Method-specific parameters as JSON-able values."""
+
+    @classmethod
+    @abstractmethod
+    def _from_params(cls, d: dict[str, Any], volume: np.ndarray) -> LightFieldModel:
+        """Inverse of :meth:`_params`."""
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"method": self.method, "volume_mm": np.asarray(self.volume).tolist(),
+                "params": self._params()}
+
+    @staticmethod
+    def from_dict(d: dict[str, Any]) -> LightFieldModel:
+        """Rebuild any registered method from :meth:`to_dict` output."""
+        from plenoptrack.calibration import registry
+
+        try:
+            cls = registry.METHODS[d["method"]]
+        except KeyError as exc:
+            raise PlenoptrackError(f"unknown calibration method {d.get('method')!r}") from exc
+        vol = np.asarray(d["volume_mm"], dtype=float)
+        if vol.shape != (3, 2) or not np.all(np.isfinite(vol)):
+            raise PlenoptrackError("calibration volume_mm must be a finite 3x2 table")
+        return cls._from_params(d["params"], vol)
+
+
+def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Batched ``a x = b`` for (P, k, k), (P, k); singular systems give a zero step."""
+    try:
+        return np.linalg.solve(a, b[..., None])[..., 0]
+    except np.linalg.LinAlgError:
+        out = np.zeros_like(b)
+        for i in range(len(a)):
+            try:
+                out[i] = np.linalg.solve(a[i], b[i])
+            except np.linalg.LinAlgError:
+                out[i] = np.linalg.lstsq(a[i], b[i], rcond=None)[0]
+        return out
