@@ -66,7 +66,16 @@ def test_views_index_and_flat_field(workdir):
     assert list(index.columns[:3]) == ["file", "u", "v"]
     assert len(index) == 97  # samples1d = 11: integer offsets with |d| < 5.5
     cam = Camera.from_toml(workdir / "cam.toml")
-    np.testing.assert_allclose(index["u"], -index["u_px"] * cam.uv_per_pixel_mm, atol=1e-9)
+    # u = -u_px * p_p l_i / f_mu for views inside the aperture image; edge views sit at
+    # the light-weighted centroid of their footprint, pulled inwards
+    nominal = -index[["u_px", "v_px"]].to_numpy() * cam.uv_per_pixel_mm
+    got = index[["u", "v"]].to_numpy()
+    radius = cam.resolution().micro_image_diameter_px / 2
+    inner = np.hypot(index.u_px, index.v_px) + 1.5 * np.sqrt(2) <= radius
+    assert inner.sum() >= 9
+    np.testing.assert_allclose(got[inner], nominal[inner], atol=1e-9)
+    outer = np.hypot(index.u_px, index.v_px) > radius - 0.5
+    assert (np.hypot(*got[outer].T) < np.hypot(*nominal[outer].T) - 1e-3).all()
     centre = index[(index["u_px"] == 0) & (index["v_px"] == 0)]["file"].iloc[0]
     img = tifffile.imread(workdir / "views" / centre)
     assert img.ndim == 2 and img.dtype == np.float32

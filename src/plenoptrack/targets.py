@@ -30,6 +30,7 @@ from typing import Literal
 
 import numpy as np
 import pandas as pd
+from numba import njit
 from scipy import ndimage
 from scipy.spatial import cKDTree
 
@@ -130,7 +131,7 @@ def find_dots(
     PlenoptrackError
         For a non-2-D image, an unknown method or an image without valid pixels.
     """
-    from skimage.measure import label, regionprops
+    from skimage.measure import label
 
     img = np.asarray(view_image, dtype=np.float64)
     if img.ndim != 2:
@@ -162,78 +163,129 @@ def find_dots(
     binary[valid] = sv > thr
     card_level = float(np.median(sv[sv <= thr])) if np.any(sv <= thr) else 0.0
     lab = label(binary, connectivity=2)
-    # the NaN area plus a one-pixel frame around the image: a region touching it is partial
-    bad = np.pad(~valid, 1, constant_values=True)
-    out = []
+    n_lab = int(lab.max())
+    if n_lab == 0:
+        empty.attrs.update(dark=dark, threshold=thr, method=method)
+        return empty
+    idx = np.arange(1, n_lab + 1)
+    area = np.bincount(lab.ravel(), minlength=n_lab + 1)[1:]
+    g = grow_px if method == "weighted" else 0
+    # partial dots: the region grown by g + 1 px meets the NaN area or the image frame
     struct = ndimage.generate_binary_structure(2, 1)
-    for rp in regionprops(lab):
-        if rp.area < min_area_px or (max_area_px is not None and rp.area > max_area_px):
-            continue
-        r0, c0, r1, c1 = rp.bbox
-        g = grow_px if method == "weighted" else 0
-        pad = g + 1
-        # window in padded coordinates (offset 1): rows r0-pad .. r1+pad
-        pr0, pc0 = r0 - pad + 1, c0 - pad + 1
-        pr1, pc1 = r1 + pad + 1, c1 + pad + 1
-        if pr0 < 0 or pc0 < 0 or pr1 > rows + 2 or pc1 > cols + 2:
-            continue  # dilated region would leave the image
-        mask = np.zeros((pr1 - pr0, pc1 - pc0), dtype=bool)
-        mask[pad:pad + (r1 - r0), pad:pad + (c1 - c0)] = rp.image
-        # touching the border / NaN: the region grown by one pixel meets a bad pixel
-        touch = ndimage.binary_dilation(mask, struct, iterations=g + 1)
-        if np.any(touch & bad[pr0:pr1, pc0:pc1]):
-            continue
-        if method == "binary":
-            rr, cc = rp.centroid
-            contrast = float(sig[rp.coords[:, 0], rp.coords[:, 1]].max() - card_level)
-        else:
-            grown = ndimage.binary_dilation(mask, struct, iterations=g) if g else mask
-            # do not take pixels of another region
-            other = lab[max(pr0 - 1, 0):pr1 - 1, max(pc0 - 1, 0):pc1 - 1]
-            if other.shape == grown.shape:
-                grown &= (other == 0) | (other == rp.label)
-            wr, wc = np.nonzero(grown)
-            ir, ic = wr + pr0 - 1, wc + pc0 - 1
-            base = (_local_card_level(sig, lab, rp, g, ir, ic, card_level) if local_level
-                    else card_level)
-            w = np.clip(sig[ir, ic] - base, 0.0, None)
-            tot = w.sum()
-            if not tot > 0:
-                continue
-            rr, cc = float(w @ ir / tot), float(w @ ic / tot)
-            contrast = float(w.max())
-        out.append((rr, cc, int(rp.area), contrast))
-    df = pd.DataFrame(out, columns=["row", "col", "area_px", "contrast"]) if out else empty
+    bad = np.pad(~valid, 1, constant_values=True)
+    bad = ndimage.binary_dilation(bad, struct, iterations=g + 1)[1:-1, 1:-1]
+    partial = ndimage.maximum(bad, lab, idx).astype(bool)
+    keep = (area >= min_area_px) & ~partial
+    if max_area_px is not None:
+        keep &= area <= max_area_px
+    rr_img, cc_img = np.indices(img.shape, dtype=np.float64)
+    if method == "binary":
+        rr = ndimage.mean(rr_img, lab, idx)
+        cc = ndimage.mean(cc_img, lab, idx)
+        contrast = ndimage.maximum(sig, lab, idx) - card_level
+    else:
+        # each region grown by g px (cityblock, never into another region); the card level
+        # under it from a plane fitted to the card pixels g+1 .. g+4 px around it
+        objs = ndimage.find_objects(lab)
+        bbox = np.array([(o[0].start, o[1].start, o[0].stop, o[1].stop) for o in objs],
+                        dtype=np.int64)
+        res = _weighted_centroids(np.where(valid, sig, np.nan), lab.astype(np.int64), bbox,
+                                  np.flatnonzero(keep).astype(np.int64), int(g),
+                                  bool(local_level), float(card_level))
+        rr = np.full(n_lab, np.nan)
+        cc = np.full(n_lab, np.nan)
+        contrast = np.zeros(n_lab)
+        tot = np.zeros(n_lab)
+        kk = np.flatnonzero(keep)
+        rr[kk], cc[kk], contrast[kk], tot[kk] = res.T
+        keep &= tot > 0
+    df = pd.DataFrame({"row": rr[keep], "col": cc[keep], "area_px": area[keep].astype(int),
+                       "contrast": np.asarray(contrast, dtype=float)[keep]})
     df.attrs.update(dark=dark, threshold=thr, method=method)
     return df
 
 
-def _local_card_level(sig, lab, rp, g, ir, ic, fallback):
-    """Card level under a dot: a plane fitted to the card pixels of a ring around it.
+@njit(cache=True)
+def _weighted_centroids(sig, lab, bbox, which, g, local, card_level):  # pragma: no cover
+    """Contrast-weighted centroids of the regions ``which`` (0-based label indices).
 
-    The ring is the region dilated by ``g + 4`` px minus the region dilated by ``g + 1``,
-    without pixels of any thresholded region or NaN; the plane removes what remains of
-    the background gradient (e.g. next to a dark surround), which would bias the
-    weighted centroid. Returns the level at pixels ``(ir, ic)``; ``fallback`` (a scalar)
-    when the ring has fewer than 8 pixels.
+    For region L the window is its bounding box padded by ``g + 4`` px; a two-pass
+    chamfer gives every window pixel its cityblock distance d to the region. Pixels with
+    d <= g that belong to no other region are the grown region; card pixels (no region,
+    finite) with g + 1 < d <= g + 4 form the ring to which a plane is fitted (the local
+    card level; ``card_level`` when the ring has < 8 pixels or ``local`` is False).
+    Returns (n, 4): row, col, peak contrast, total weight.
     """
     rows, cols = sig.shape
-    r0, c0, r1, c1 = rp.bbox
-    pad = g + 4
-    wr0, wc0 = max(r0 - pad, 0), max(c0 - pad, 0)
-    wr1, wc1 = min(r1 + pad, rows), min(c1 + pad, cols)
-    m = np.zeros((wr1 - wr0, wc1 - wc0), dtype=bool)
-    m[r0 - wr0:r1 - wr0, c0 - wc0:c1 - wc0] = rp.image
-    outer = ndimage.binary_dilation(m, iterations=g + 4)
-    inner = ndimage.binary_dilation(m, iterations=g + 1)
-    win = sig[wr0:wr1, wc0:wc1]
-    ring = outer & ~inner & (lab[wr0:wr1, wc0:wc1] == 0) & np.isfinite(win)
-    rr, cc = np.nonzero(ring)
-    if len(rr) < 8:
-        return fallback
-    A = np.column_stack([np.ones(len(rr)), rr + wr0, cc + wc0])
-    coef, *_ = np.linalg.lstsq(A, win[rr, cc], rcond=None)
-    return coef[0] + coef[1] * ir + coef[2] * ic
+    out = np.zeros((len(which), 4))
+    big = 1 << 30
+    for n in range(len(which)):
+        L = which[n] + 1
+        pad = g + 4
+        r0 = max(bbox[which[n], 0] - pad, 0)
+        c0 = max(bbox[which[n], 1] - pad, 0)
+        r1 = min(bbox[which[n], 2] + pad, rows)
+        c1 = min(bbox[which[n], 3] + pad, cols)
+        h, w = r1 - r0, c1 - c0
+        d = np.empty((h, w), dtype=np.int64)
+        for i in range(h):
+            for j in range(w):
+                d[i, j] = 0 if lab[r0 + i, c0 + j] == L else big
+        for i in range(h):
+            for j in range(w):
+                if i > 0 and d[i - 1, j] + 1 < d[i, j]:
+                    d[i, j] = d[i - 1, j] + 1
+                if j > 0 and d[i, j - 1] + 1 < d[i, j]:
+                    d[i, j] = d[i, j - 1] + 1
+        for i in range(h - 1, -1, -1):
+            for j in range(w - 1, -1, -1):
+                if i < h - 1 and d[i + 1, j] + 1 < d[i, j]:
+                    d[i, j] = d[i + 1, j] + 1
+                if j < w - 1 and d[i, j + 1] + 1 < d[i, j]:
+                    d[i, j] = d[i, j + 1] + 1
+        a = np.zeros((3, 3))
+        bv = np.zeros(3)
+        cnt = 0
+        if local:
+            for i in range(h):
+                for j in range(w):
+                    v = sig[r0 + i, c0 + j]
+                    if g + 1 < d[i, j] <= g + 4 and lab[r0 + i, c0 + j] == 0 and v == v:
+                        x = (1.0, float(r0 + i), float(c0 + j))
+                        for p in range(3):
+                            bv[p] += x[p] * v
+                            for q in range(3):
+                                a[p, q] += x[p] * x[q]
+                        cnt += 1
+        coef = np.array([card_level, 0.0, 0.0])
+        if cnt >= 8:
+            if abs(np.linalg.det(a)) > 1e-9 * float(cnt) ** 3:
+                coef = np.linalg.solve(a, bv)
+        tot = 0.0
+        sr = 0.0
+        sc = 0.0
+        peak = 0.0
+        for i in range(h):
+            for j in range(w):
+                lv = lab[r0 + i, c0 + j]
+                v = sig[r0 + i, c0 + j]
+                if d[i, j] <= g and (lv == 0 or lv == L) and v == v:
+                    wt = v - (coef[0] + coef[1] * (r0 + i) + coef[2] * (c0 + j))
+                    if wt > 0:
+                        tot += wt
+                        sr += wt * (r0 + i)
+                        sc += wt * (c0 + j)
+                        if wt > peak:
+                            peak = wt
+        if tot > 0:
+            out[n, 0] = sr / tot
+            out[n, 1] = sc / tot
+        else:
+            out[n, 0] = np.nan
+            out[n, 1] = np.nan
+        out[n, 2] = peak
+        out[n, 3] = tot
+    return out
 
 
 # ----------------------------------------------------------------------------- grid

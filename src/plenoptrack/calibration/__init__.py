@@ -4,6 +4,7 @@ from plenoptrack.calibration.dlfc import DLFC
 from plenoptrack.calibration.model import BatchTriangulation, LightFieldModel, Triangulation
 from plenoptrack.calibration.polynomial import Polynomial, exponents
 from plenoptrack.calibration.thinlens import ThinLensModel
+from plenoptrack.calibration.vdw import VDW
 
-__all__ = ["DLFC", "BatchTriangulation", "LightFieldModel", "Polynomial", "ThinLensModel",
+__all__ = ["DLFC", "VDW", "BatchTriangulation", "LightFieldModel", "Polynomial", "ThinLensModel",
            "Triangulation", "exponents"]

@@ -116,6 +116,9 @@ class LightFieldModel(ABC):
     method: ClassVar[str] = ""
     #: (3, 2) [[Xmin, Xmax], [Ymin, Ymax], [Zmin, Zmax]] of the calibration data, mm
     volume: np.ndarray
+    #: optional (n, 2) table: aperture radius |(u, v)| mm -> (s, t) scatter mm (per
+    #: coordinate) of the calibration residuals; weights the triangulation
+    noise: np.ndarray | None = None
 
     # ------------------------------------------------------------------ mapping
     @abstractmethod
@@ -178,26 +181,39 @@ class LightFieldModel(ABC):
         return best
 
     # ------------------------------------------------------------ triangulation
-    def _residuals(self, x, uv, st, mask):
+    def _residuals(self, x, uv, st, mask, w=None):
+        """Weighted residuals (P, V, 2); zero where ``mask`` is False."""
         p, v = mask.shape
         calc = self.project(np.repeat(x, v, axis=0), uv.reshape(-1, 2)).reshape(p, v, 2)
-        return np.where(mask[..., None], calc - st, 0.0)
+        wm = mask if w is None else np.where(mask, w, 0.0)
+        return np.where(mask[..., None], calc - st, 0.0) * wm[..., None]
 
-    def _residual_and_jac(self, x, uv, st, mask):
+    def _residual_and_jac(self, x, uv, st, mask, w=None):
         p, v = mask.shape
         xr = np.repeat(x, v, axis=0)
         uvr = uv.reshape(-1, 2)
         calc, jac = self.project_and_jacobian(xr, uvr)
-        r = np.where(mask[..., None], calc.reshape(p, v, 2) - st, 0.0)
-        j = jac.reshape(p, v, 2, 3) * mask[..., None, None]
+        wm = mask.astype(float) if w is None else np.where(mask, w, 0.0)
+        r = np.where(mask[..., None], calc.reshape(p, v, 2) - st, 0.0) * wm[..., None]
+        j = jac.reshape(p, v, 2, 3) * wm[..., None, None]
         return r, j
 
-    def _lm(self, x, uv, st, mask, max_iter=50, tol=1e-10):
+    def view_sigma(self, uv: np.ndarray) -> np.ndarray | None:
+        """Expected ``(s, t)`` scatter (mm, per coordinate) of an observation through
+        aperture point ``uv`` (..., 2), from the calibration residuals by aperture radius
+        (``noise``); None when the model has no noise table."""
+        noise = getattr(self, "noise", None)
+        if noise is None:
+            return None
+        rho = np.hypot(uv[..., 0], uv[..., 1])
+        return np.interp(rho, noise[:, 0], noise[:, 1])
+
+    def _lm(self, x, uv, st, mask, w=None, max_iter=50, tol=1e-10):
         """Vectorised Levenberg-Marquardt over points (rows of ``x``)."""
         x = x.copy()
         p = len(x)
         lam = np.full(p, 1e-3)
-        r, j = self._residual_and_jac(x, uv, st, mask)
+        r, j = self._residual_and_jac(x, uv, st, mask, w)
         cost = (r**2).sum(axis=(1, 2))
         active = np.ones(p, dtype=bool)
         converged = np.zeros(p, dtype=bool)
@@ -212,7 +228,8 @@ class LightFieldModel(ABC):
             damp = lam[ia, None] * np.maximum(np.diagonal(a, axis1=1, axis2=2), 1e-12)
             step = -_solve(a + damp[:, :, None] * np.eye(3), g)
             xn = x[ia] + step
-            rn, jn = self._residual_and_jac(xn, uv[ia], st[ia], mask[ia])
+            rn, jn = self._residual_and_jac(xn, uv[ia], st[ia], mask[ia],
+                                            None if w is None else w[ia])
             cn = (rn**2).sum(axis=(1, 2))
             good = np.isfinite(cn) & (cn <= cost[ia])
             gi = ia[good]
@@ -235,9 +252,10 @@ class LightFieldModel(ABC):
         *,
         x0: np.ndarray | None = None,
         reject: bool = True,
-        k_sigma: float = 3.0,
+        k_sigma: float = 6.0,
         floor_mm: float = 1e-3,
         min_views: int = 3,
+        weighted: bool = True,
     ) -> BatchTriangulation:
         """Triangulate ``P`` points at once (seed Table 14).
 
@@ -253,13 +271,26 @@ class LightFieldModel(ABC):
             Starting points; default :meth:`initial_guess`.
         reject : bool
             Seed Table 14: while the largest discrepancy of a point exceeds
-            ``max(k_sigma * s, floor_mm)`` -- ``s`` a robust scale of its discrepancy norms,
-            ``max(1.4826 MAD, median)`` -- drop that observation and solve again, keeping at
-            least ``min_views``.
+            ``max(k_sigma * sigma, floor_mm)`` -- ``sigma`` a robust per-coordinate scale
+            of its discrepancies, ``1.4826 median |s_c - s_m|`` -- drop that observation and
+            solve again, keeping at least ``min_views``. The limit is deliberately wide
+            (6 sigma): the views at the aperture edge carry most of the depth information
+            and have the largest discrepancies, and trimming them by a tight limit biases
+            depth (measured on simulated dot cards: 3 x median trimmed ~10 % of views and
+            tripled the depth error); what it must catch are mismatched images, many
+            sigma away.
+
+        weighted : bool
+            Weight each observation by ``1 / view_sigma(uv)`` (the calibration's residual
+            scatter at that aperture radius): the views at the aperture edge are noisier
+            (vignetting, partial micro-images). Rejection then works on the weighted
+            discrepancies. No effect for a model without a noise table.
 
         Returns
         -------
         BatchTriangulation
+            Residuals and ``rms`` are unweighted, mm; the covariance accounts for the
+            weights.
         """
         uv = np.asarray(uv, dtype=float)
         st = np.asarray(st, dtype=float)
@@ -280,15 +311,19 @@ class LightFieldModel(ABC):
             raise PlenoptrackError("triangulation needs at least 2 views per point")
         uv = np.where(mask[..., None], uv, 0.0)
         st = np.where(mask[..., None], st, 0.0)
+        sig = self.view_sigma(uv) if weighted else None
+        w = None if sig is None else 1.0 / np.maximum(sig, 1e-9)
+        if w is not None:
+            w = w / np.exp(np.nanmean(np.log(np.where(mask, w, np.nan)), axis=1))[:, None]
         x = self.initial_guess(uv, st, mask) if x0 is None else np.array(x0, float).reshape(p, 3)
-        x, conv = self._lm(x, uv, st, mask)
+        x, conv = self._lm(x, uv, st, mask, w)
         todo = np.ones(p, dtype=bool) if reject else np.zeros(p, dtype=bool)
         while todo.any():
-            r = self._residuals(x, uv, st, mask)
+            r = self._residuals(x, uv, st, mask, w)
             norm = np.where(mask, np.hypot(r[..., 0], r[..., 1]), np.nan)
-            med = np.nanmedian(norm, axis=1)
-            mad = 1.4826 * np.nanmedian(np.abs(norm - med[:, None]), axis=1)
-            limit = np.maximum(k_sigma * np.maximum(mad, med), floor_mm)
+            comp = np.where(mask[..., None], np.abs(r), np.nan).reshape(p, -1)
+            sigma = 1.4826 * np.nanmedian(comp, axis=1)
+            limit = np.maximum(k_sigma * sigma, floor_mm)
             worst = np.nanargmax(np.where(mask, norm, -1.0), axis=1)
             wn = norm[np.arange(p), worst]
             drop = todo & (wn > limit) & (mask.sum(axis=1) > max(min_views, 2))
@@ -296,9 +331,10 @@ class LightFieldModel(ABC):
                 break
             idx = np.flatnonzero(drop)
             mask[idx, worst[idx]] = False
-            x[idx], conv[idx] = self._lm(x[idx], uv[idx], st[idx], mask[idx])
+            x[idx], conv[idx] = self._lm(x[idx], uv[idx], st[idx], mask[idx],
+                                         None if w is None else w[idx])
             todo = drop
-        r, j = self._residual_and_jac(x, uv, st, mask)
+        r, j = self._residual_and_jac(x, uv, st, mask, w)
         n = mask.sum(axis=1)
         dof = np.maximum(2 * n - 3, 1)
         s2 = (r**2).sum(axis=(1, 2)) / dof
@@ -308,7 +344,8 @@ class LightFieldModel(ABC):
         cov[ok] = s2[ok, None, None] * np.linalg.inv(a[ok])
         calc = self.project(np.repeat(x, v, axis=0), uv.reshape(-1, 2)).reshape(p, v, 2)
         res = np.where(observed[..., None], calc - st, np.nan)
-        rms = np.sqrt((r**2).sum(axis=(1, 2)) / np.maximum(2 * n, 1))
+        ru = np.where(mask[..., None], res, 0.0)
+        rms = np.sqrt((ru**2).sum(axis=(1, 2)) / np.maximum(2 * n, 1))
         return BatchTriangulation(x, cov, res, mask, rms, conv)
 
     def triangulate(self, uv: np.ndarray, st: np.ndarray, **kw) -> Triangulation:
@@ -335,8 +372,10 @@ class LightFieldModel(ABC):
         """Inverse of :meth:`_params`."""
 
     def to_dict(self) -> dict[str, Any]:
+        noise = getattr(self, "noise", None)
         return {"method": self.method, "volume_mm": np.asarray(self.volume).tolist(),
-                "params": self._params()}
+                "params": self._params(),
+                "noise_rho_sigma_mm": None if noise is None else np.asarray(noise).tolist()}
 
     @staticmethod
     def from_dict(d: dict[str, Any]) -> LightFieldModel:
@@ -350,7 +389,16 @@ class LightFieldModel(ABC):
         vol = np.asarray(d["volume_mm"], dtype=float)
         if vol.shape != (3, 2) or not np.all(np.isfinite(vol)):
             raise PlenoptrackError("calibration volume_mm must be a finite 3x2 table")
-        return cls._from_params(d["params"], vol)
+        model = cls._from_params(d["params"], vol)
+        noise = d.get("noise_rho_sigma_mm")
+        if noise is not None:
+            noise = np.asarray(noise, dtype=float)
+            if noise.ndim != 2 or noise.shape[1] != 2 or not np.all(np.isfinite(noise)) \
+                    or np.any(noise[:, 1] <= 0) or np.any(np.diff(noise[:, 0]) <= 0):
+                raise PlenoptrackError("calibration noise table must be increasing aperture "
+                                       "radii with positive sigmas")
+            model.noise = noise
+        return model
 
 
 def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:

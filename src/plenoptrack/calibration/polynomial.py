@@ -78,12 +78,29 @@ def exponents(n_in: int, order: int) -> np.ndarray:
     return np.array(rows)
 
 
-def _powers(q: np.ndarray, order: int) -> np.ndarray:
-    """q (N, n_in) -> powers (order+1, N, n_in) with powers[p] = q**p."""
-    out = np.empty((order + 1, *q.shape))
-    out[0] = 1.0
-    for p in range(1, order + 1):
-        out[p] = out[p - 1] * q
+@njit(cache=True, parallel=True)
+def _design(q, exps):  # pragma: no cover - numba
+    """Monomials (N, n_terms) of normalised inputs q (N, n_in)."""
+    n, n_in = q.shape
+    n_terms = exps.shape[0]
+    order = 0
+    for k in range(n_terms):
+        d = 0
+        for m in range(n_in):
+            d += exps[k, m]
+        order = max(order, d)
+    out = np.empty((n, n_terms))
+    for r in prange(n):
+        pw = np.empty((n_in, order + 1))
+        for m in range(n_in):
+            pw[m, 0] = 1.0
+            for e in range(1, order + 1):
+                pw[m, e] = pw[m, e - 1] * q[r, m]
+        for k in range(n_terms):
+            mono = 1.0
+            for m in range(n_in):
+                mono *= pw[m, exps[k, m]]
+            out[r, k] = mono
     return out
 
 
@@ -127,12 +144,8 @@ class Polynomial:
 
     def design(self, x: np.ndarray) -> np.ndarray:
         """Monomials of the normalised inputs, (N, n_terms)."""
-        q = self.normalise(np.atleast_2d(x))
-        pw = _powers(q, self.order)
-        out = np.ones((q.shape[0], self.n_terms))
-        for k in range(self.n_in):
-            out *= pw[self.exps[:, k], :, k].T
-        return out
+        q = np.ascontiguousarray(self.normalise(np.atleast_2d(x)))
+        return _design(q, self.exps)
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         """Evaluate at inputs (N, n_in) -> (N, n_out)."""
@@ -182,7 +195,17 @@ class Polynomial:
             a_w, y_w = a * w, y * w
         else:
             a_w, y_w = a, y
-        coef, _, rank, sv = np.linalg.lstsq(a_w, y_w, rcond=None)
+        # normal equations (fast; the normalised system is well conditioned) unless the
+        # conditioning says otherwise, then an SVD least-squares solve with a rank check
+        ata = a_w.T @ a_w
+        ev = np.linalg.eigvalsh(ata)
+        cond = float(np.sqrt(ev[-1] / ev[0])) if ev[0] > 0 else np.inf
+        rank = len(exps)
+        if cond < 1e5:
+            coef = np.linalg.solve(ata, a_w.T @ y_w)
+            sv = np.array([np.sqrt(ev[-1]), np.sqrt(ev[0])])
+        else:
+            coef, _, rank, sv = np.linalg.lstsq(a_w, y_w, rcond=None)
         if rank < len(exps):
             raise PlenoptrackError(
                 f"{what}: the least-squares system is rank deficient (rank {rank} of "

@@ -30,9 +30,9 @@ def _root() -> None:
 
 
 def _register() -> None:
-    from plenoptrack.cli import lightfield, mla, simulate, theory
+    from plenoptrack.cli import calibrate, lightfield, mla, simulate, theory
 
-    for module in (theory, simulate, mla, lightfield):
+    for module in (theory, simulate, mla, lightfield, calibrate):
         module.register(app)
 
 

@@ -22,8 +22,7 @@ import numpy as np
 import pandas as pd
 import typer
 
-from plenoptrack.camera import Camera
-from plenoptrack.cli.common import check_output, load_camera, progress
+from plenoptrack.cli.common import check_output, load_grid_camera, progress
 from plenoptrack.errors import PlenoptrackError
 from plenoptrack.io import atomic_path, read_image, write_tiff
 from plenoptrack.lightfield import (
@@ -34,8 +33,7 @@ from plenoptrack.lightfield import (
     perspective_views,
     refocus,
 )
-from plenoptrack.lightfield.decode import DEFAULT_SAMPLES1D, check_camera_matches
-from plenoptrack.mla.grid import MicrolensGrid
+from plenoptrack.lightfield.decode import DEFAULT_SAMPLES1D
 
 MlaOpt = Annotated[Path, typer.Option("--mla", "-m", help="Microlens grid (MLA JSON file).")]
 Samples1dOpt = Annotated[int, typer.Option(
@@ -50,16 +48,7 @@ CameraOpt = Annotated[Path | None, typer.Option(
 def _load(raw: Path, mla: Path, camera: Path | None, white: Path | None, dark: Path | None,
           samples1d: int) -> LightField:
     """Validate every input (cheap checks first), then decode."""
-    grid = MicrolensGrid.load(mla)
-    cam = load_camera(camera)
-    check_camera_matches(grid, cam, camera)
-    use = cam if cam is not None else grid.camera
-    if use is None:
-        raise PlenoptrackError(
-            "the MLA file carries no camera description and no --camera was given; "
-            "(u, v) and (s, t) in mm need the pixel pitch, microlens focal length and the "
-            "main-lens focal length and magnification", mla)
-    _check_optics(use, camera if cam is not None else mla)
+    grid, use = load_grid_camera(mla, camera)
     if samples1d < 1:
         raise PlenoptrackError(f"--samples1d must be a positive integer, got {samples1d}")
     raw_img = read_image(raw)
@@ -73,14 +62,6 @@ def _load(raw: Path, mla: Path, camera: Path | None, white: Path | None, dark: P
         grid.check_image(dark_img, dark)
     return decode(raw_img, grid, samples1d=samples1d, white=white_img, dark=dark_img,
                   camera=use, raw_path=raw, white_path=white, dark_path=dark)
-
-
-def _check_optics(cam: Camera, source: Path) -> None:
-    try:
-        cam.uv_per_pixel_mm  # noqa: B018 - needs pixel pitch, f_mu, F, M
-        cam.micro_image_scale  # noqa: B018
-    except PlenoptrackError as exc:
-        raise PlenoptrackError(exc.reason, source) from None
 
 
 @contextlib.contextmanager
@@ -186,7 +167,10 @@ def refocus_cmd(
     alpha: Annotated[float | None, typer.Option(
         help="Refocus parameter alpha = l_i'/l_i (1 = nominal focal plane).")] = None,
     z_mm: Annotated[float | None, typer.Option(
-        "--z-mm", help="Depth from the nominal focal plane, mm (+ away); thin lens.")] = None,
+        "--z-mm", help="Depth, mm (+ away): from the nominal focal plane (thin lens), or "
+        "in the target frame with -c.")] = None,
+    calibration: Annotated[Path | None, typer.Option(
+        "--calibration", "-c", help="Calibration JSON: refocus at --z-mm through it.")] = None,
     samples1d: Samples1dOpt = DEFAULT_SAMPLES1D,
     white: WhiteOpt = None,
     dark: DarkOpt = None,
@@ -195,8 +179,15 @@ def refocus_cmd(
     """One refocused image (seed Eq. 3, shift-and-add over the views) as float32 TIFF.
 
     Pixel (row, col) is at (s', t') = (s0 + col*step, t0 + row*step) mm on the refocus
-    plane (given in the TIFF description).
+    plane (given in the TIFF description). With -c the plane is Z = --z-mm in the target
+    frame and pixel (s', t') shows the object point the centre view sees there; the
+    calibration's ray mapping corrects distortion and misalignment.
     """
+    if calibration is not None:
+        if z_mm is None or alpha is not None:
+            raise PlenoptrackError("with --calibration give --z-mm (target frame), not "
+                                   "--alpha")
+        return _refocus_calibrated(raw, mla, out, z_mm, calibration, white, dark, camera)
     if (alpha is None) == (z_mm is None):
         raise PlenoptrackError("give exactly one of --alpha or --z-mm")
     if alpha is not None and not (np.isfinite(alpha) and alpha > 0):
@@ -215,6 +206,28 @@ def refocus_cmd(
     desc = {"alpha": a, "z_mm": z, **_geometry(v)}
     write_tiff(out, img, description=json.dumps(desc), metadata=None)
     typer.echo(f"refocused at alpha = {a:.6f} (z = {z:.3f} mm) -> {out}")
+
+
+def _refocus_calibrated(raw, mla, out, z_mm, calibration, white, dark, camera) -> None:
+    from plenoptrack.calibration.fit import CalibrationFile
+    from plenoptrack.calibration.sampler import CalibratedSampler
+
+    if not np.isfinite(z_mm):
+        raise PlenoptrackError("--z-mm must be finite")
+    check_output(out)
+    grid, _ = load_grid_camera(mla, camera)
+    cal = CalibrationFile.load(calibration, grid)
+    lo, hi = cal.model.volume[2]
+    if not lo - 0.1 * (hi - lo) <= z_mm <= hi + 0.1 * (hi - lo):
+        raise PlenoptrackError(f"--z-mm {z_mm} is outside the calibrated depth range "
+                               f"{lo:g} .. {hi:g} mm", calibration)
+    lf = _load(raw, mla, camera, white, dark, cal.samples1d)
+    v = perspective_views(lf)
+    img = refocus(v, sampler=CalibratedSampler(cal.model, float(z_mm)))
+    desc = {"z_mm": float(z_mm), "calibration": str(calibration), "method": cal.method,
+            **_geometry(v)}
+    write_tiff(out, img, description=json.dumps(desc), metadata=None)
+    typer.echo(f"refocused at Z = {z_mm:g} mm ({cal.method} calibration) -> {out}")
 
 
 def focal_stack_cmd(

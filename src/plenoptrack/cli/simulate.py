@@ -181,6 +181,50 @@ def dots_cmd(
                       tilt=tilt_deg, shift=shift_mm)
 
 
+@sim_app.command("targets")
+def targets_cmd(
+    camera: CameraOpt,
+    out_dir: Annotated[Path, typer.Option("--out-dir", "-o", help="Folder for the images, "
+                                          "their truth tables and targets.csv.")],
+    z_mm: Annotated[tuple[float, float], typer.Option(help="First and last card depth, mm.")],
+    planes: Annotated[int, typer.Option(help="Number of card depths (evenly spaced).")],
+    spacing_mm: Annotated[float, typer.Option(help="Dot spacing, mm.")],
+    dot_diameter_mm: Annotated[float, typer.Option(help="Dot diameter, mm.")],
+    bright: Annotated[bool, typer.Option("--bright", help="Bright dots on black.")] = False,
+    tilt_deg: TiltOpt = (0.0, 0.0),
+    shift_mm: ShiftOpt = (0.0, 0.0, 0.0),
+    seed: SeedOpt = 0,
+    no_noise: NoNoiseOpt = False,
+    rays_per_pixel: RaysOpt = 64,
+    exposure: ExposureOpt = 0.7,
+) -> None:
+    """A calibration series: one card per depth (a traverse along the camera axis; the rig
+    pose --tilt-deg/--shift-mm is the same for all) plus OUT_DIR/targets.csv (file,z_mm)
+    for `plenoptrack calibrate fit`."""
+    from plenoptrack.simulate import DotCard
+
+    if planes < 1:
+        raise PlenoptrackError(f"--planes must be at least 1, got {planes}")
+    if not out_dir.is_dir():
+        if out_dir.exists():
+            raise PlenoptrackError("output path exists and is not a folder", out_dir)
+        out_dir.mkdir(parents=True)
+    cam = _load(camera)
+    rows = []
+    for k, z in enumerate(np.linspace(z_mm[0], z_mm[1], planes)):
+        name = f"card_z{z:+06.2f}mm.tif"
+        scene = DotCard(z_mm=float(z), spacing_mm=spacing_mm, dot_diameter_mm=dot_diameter_mm,
+                        dark_dots=not bright)
+        _render_and_write(cam, scene, out_dir / name, out_dir / f"card_z{z:+06.2f}mm_dots.csv",
+                          "dots", seed=seed + k, noise=not no_noise, rays=rays_per_pixel,
+                          exposure=exposure, tilt=tilt_deg, shift=shift_mm)
+        rows.append((name, float(z)))
+    manifest = out_dir / "targets.csv"
+    with atomic_path(manifest) as tmp:
+        pd.DataFrame(rows, columns=["file", "z_mm"]).to_csv(tmp, index=False)
+    typer.echo(f"manifest -> {manifest}")
+
+
 @sim_app.command("particles")
 def particles_cmd(
     camera: CameraOpt,

@@ -127,10 +127,73 @@ class ViewGeometry:
     def uv_mm(self) -> np.ndarray:
         """``(u, v)`` of each view on the main-lens aperture plane, mm, shape (n_views, 2).
 
-        ``(u, v) = -(du_px, dv_px) * p_p * l_i / f_mu`` (the micro-image is an inverted
-        image of the aperture).
+        ``(u, v) = -(du_eff, dv_eff) * p_p * l_i / f_mu`` (the micro-image is an inverted
+        image of the aperture), where ``(du_eff, dv_eff)`` is the view's effective offset
+        (:func:`effective_offsets`): equal to its pixel offset ``offsets_px`` for views
+        whose sampling footprint lies inside the aperture image, and pulled inwards, to
+        the centroid of the part of the footprint that receives light, for views at the
+        edge of the micro-image. Without an f-number in the camera the nominal offsets
+        are used.
         """
-        return -self.offsets_px * self.require_camera().uv_per_pixel_mm
+        cam = self.require_camera()
+        try:
+            radius = 0.5 * cam.aperture_diameter_mm * cam._need(
+                "microlens_array", "focal_length_mm") / cam.optics.l_i / cam._need(
+                "sensor", "pixel_pitch_mm")
+        except PlenoptrackError:
+            return -self.offsets_px * cam.uv_per_pixel_mm
+        return -effective_offsets(self.offsets_px, radius) * cam.uv_per_pixel_mm
+
+
+def _footprint_1d(step: float = 1.0 / 24) -> tuple[np.ndarray, np.ndarray]:
+    """Sampling footprint (x, weight) of one decoded sample along one sensor axis, px.
+
+    A sample at a fractional position is a bilinear blend of the two neighbouring pixels,
+    each integrating a unit box; averaged over the (uniformly distributed) fractional
+    position of the micro-image centres this is the box convolved with the mean bilinear
+    kernel, a smooth bump of half-width 1.5 px.
+    """
+    x = np.arange(-1.5 + step / 2, 1.5, step)
+    phi = (np.arange(32) + 0.5) / 32
+    w = np.zeros_like(x)
+    for f in phi:
+        w += (1 - f) * (np.abs(x + f) <= 0.5) + f * (np.abs(x + f - 1) <= 0.5)
+    return x, w / w.sum()
+
+
+def effective_offsets(offsets_px: np.ndarray, radius_px: float) -> np.ndarray:
+    """Effective aperture offsets of views: centroid of footprint x aperture image, px.
+
+    Parameters
+    ----------
+    offsets_px : (n, 2) nominal view offsets ``(du, dv)`` from the micro-image centres.
+    radius_px : float
+        Radius of the aperture image behind a microlens (``D f_mu / (2 l_i)`` over the
+        pixel pitch), px.
+
+    Returns
+    -------
+    (n, 2) ndarray
+        The light-weighted mean offset that each view's samples actually see. Views well
+        inside the aperture image keep their nominal offset; at its edge, where part of
+        the footprint is dark, the effective offset moves inwards (a 0.1-0.3 px shift for
+        the outer ring of an 11-px aperture), which matters because a defocused point's
+        image moves with ``u`` in proportion to its defocus.
+    """
+    off = np.asarray(offsets_px, dtype=float).reshape(-1, 2)
+    x, w = _footprint_1d()
+    gx, gy = np.meshgrid(x, x)
+    ww = np.outer(w, w)
+    out = off.copy()
+    for k, (du, dv) in enumerate(off):
+        if np.hypot(du, dv) + 1.5 * np.sqrt(2) <= radius_px:
+            continue  # footprint fully lit
+        px, py = gx + du, gy + dv
+        lit = ww * (px * px + py * py <= radius_px * radius_px)
+        tot = lit.sum()
+        if tot > 0:
+            out[k] = (lit * px).sum() / tot, (lit * py).sum() / tot
+    return out
 
 
 @dataclass

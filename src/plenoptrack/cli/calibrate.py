@@ -1,0 +1,193 @@
+"""``plenoptrack calibrate fit|check``: volumetric calibration from dot-card targets.
+
+Target frame (DESIGN.md): X grows with image columns, Y with image rows, Z away from the
+camera (the manifest's z_mm); origin = the dot imaged nearest the sensor centre in the
+centre view of the plane in the middle of the depth range (``--origin-px`` to choose
+another), indices kept consistent across planes.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import numpy as np
+import pandas as pd
+import typer
+
+from plenoptrack.calibration.fit import (
+    METHOD_NAMES,
+    CalibrationFile,
+    calibrate,
+    dot_table,
+    read_manifest,
+    write_report,
+)
+from plenoptrack.cli.common import check_output, load_grid_camera, progress
+from plenoptrack.errors import PlenoptrackError
+from plenoptrack.io import read_image, write_table
+from plenoptrack.lightfield import decode, perspective_views
+from plenoptrack.lightfield.decode import DEFAULT_SAMPLES1D
+from plenoptrack.targets import detect_target
+
+app = typer.Typer(help="Volumetric calibration (thin lens, VDW, DLFC) from dot-card images.",
+                  no_args_is_help=True)
+
+MlaOpt = Annotated[Path, typer.Option("--mla", "-m", help="Microlens grid (MLA JSON file).")]
+CameraOpt = Annotated[Path | None, typer.Option(
+    "--camera", help="Camera TOML (optics; overrides the MLA file's).")]
+WhiteOpt = Annotated[Path | None, typer.Option(
+    "--white", help="White image for normalisation of the target views.")]
+OriginOpt = Annotated[tuple[float, float] | None, typer.Option(
+    "--origin-px", help="Sensor position X Y (px) near the image of the origin dot "
+    "(default: the sensor centre).")]
+
+
+def _white(path: Path | None, grid):
+    if path is None:
+        return None
+    img = read_image(path)
+    grid.check_image(img, path)
+    return img
+
+
+@app.command("fit")
+def fit_cmd(
+    targets: Annotated[Path, typer.Argument(help="Manifest CSV: file,z_mm (paths relative "
+                                            "to it; z may come from names like "
+                                            "card_z+05.00mm.tif).")],
+    mla: MlaOpt,
+    spacing_mm: Annotated[float, typer.Option("--spacing-mm", help="Dot spacing, mm.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Calibration JSON to write.")],
+    method: Annotated[str, typer.Option(help="dlfc | vdw | thinlens.")] = "dlfc",
+    order: Annotated[int, typer.Option(help="Polynomial order (DLFC/VDW), 1-4.")] = 3,
+    camera: CameraOpt = None,
+    white: WhiteOpt = None,
+    samples1d: Annotated[int, typer.Option(help="Aperture diameter in view offsets (11 -> "
+                                           "97 views).")] = DEFAULT_SAMPLES1D,
+    origin_px: OriginOpt = None,
+    centroid: Annotated[str, typer.Option(help="Dot centroids: weighted | binary.")] =
+    "weighted",
+    report: Annotated[Path | None, typer.Option(
+        "--report", help="Folder for diagnostics (CSV tables + residuals.png).")] = None,
+    heldout: Annotated[bool, typer.Option(
+        "--heldout/--no-heldout", help="Leave-one-plane-out accuracy check.")] = True,
+) -> None:
+    """Fit a volumetric calibration to dot-card images at known depths."""
+    if method not in METHOD_NAMES:
+        raise PlenoptrackError(f"--method must be one of {', '.join(METHOD_NAMES)}, "
+                               f"got {method!r}")
+    if not 1 <= order <= 4:
+        raise PlenoptrackError(f"--order must be 1-4, got {order}")
+    if centroid not in ("weighted", "binary"):
+        raise PlenoptrackError(f"--centroid must be weighted or binary, got {centroid!r}")
+    check_output(out)
+    if report is not None and report.exists() and not report.is_dir():
+        raise PlenoptrackError("report path exists and is not a folder", report)
+    grid, cam = load_grid_camera(mla, camera)
+    tg = read_manifest(targets)
+    w = _white(white, grid)
+    with progress("measuring targets", len(tg)) as advance:
+        cal, diag, obs = calibrate(tg, grid, spacing_mm=spacing_mm, method=method, order=order,
+                                   camera=cam, samples1d=samples1d, white=w,
+                                   origin_px=origin_px, centroid=centroid, heldout=heldout,
+                                   progress=advance)
+    cal.save(out)
+    s = diag.summary
+    typer.echo(f"{method}: {s['n_planes']} planes, {s['n_dots']} dots, {s['n_views']} views, "
+               f"{s['n_observations']} observations")
+    line = f"fit residual RMS {s['rms_residual_mm'] * 1e3:.2f} um (microlens plane)"
+    if s.get("condition_number"):
+        line += f", condition number {s['condition_number']:.3g}"
+    typer.echo(line)
+    if "heldout_rms_z_mm" in s:
+        typer.echo("held-out planes RMS error: x {:.4f}  y {:.4f}  z {:.4f} mm".format(
+            s["heldout_rms_x_mm"], s["heldout_rms_y_mm"], s["heldout_rms_z_mm"]))
+    skipped = {k: v for k, v in obs.attrs.get("skipped_views", {}).items() if v}
+    if skipped:
+        counts = sorted({len(v) for v in skipped.values()})
+        typer.echo(f"views without usable dots (vignetted edge views, skipped): "
+                   f"{'-'.join(str(c) for c in counts[::max(len(counts) - 1, 1)])} of "
+                   f"{s['n_views'] + max(counts)} in {len(skipped)} of {s['n_planes']} images")
+    for msg in diag.warnings:
+        typer.echo(f"warning: {msg}", err=True)
+    if report is not None:
+        report.mkdir(parents=True, exist_ok=True)
+        write_report(diag, report)
+        write_table(report / "observations.csv", obs)
+        typer.echo(f"report -> {report}")
+    typer.echo(f"calibration -> {out}")
+
+
+def check_target(cal: CalibrationFile, image: np.ndarray, grid, cam, *, z_mm: float,
+                 white=None, origin_px=None, source=None) -> pd.DataFrame:
+    """Triangulate every dot of a held-out target image with a calibration.
+
+    Returns one row per dot seen in at least 5 views: ``x_mm, y_mm, z_mm, n_views``
+    (triangulated, target frame), ``i, j`` (grid node, re-indexed onto the calibration's
+    origin by the triangulated positions), nominal ``X_mm, Y_mm, Z_mm`` and the errors
+    ``dx_mm, dy_mm, dz_mm``, plus ``sigma_x_mm, sigma_y_mm, sigma_z_mm`` and ``rms_mm``.
+    """
+    lf = decode(image, grid, samples1d=cal.samples1d, white=white, camera=cam,
+                raw_path=source)
+    views = perspective_views(lf)
+    try:
+        obs = detect_target(views, spacing_mm=cal.spacing_mm, z_mm=z_mm, origin_px=origin_px)
+    except PlenoptrackError as exc:
+        raise PlenoptrackError(exc.reason, source) from None
+    obs["plane"] = 0
+    keys, _, uv, st = dot_table(obs, min_views=5)
+    if not keys:
+        raise PlenoptrackError("no dot was found in 5 or more views", source)
+    b = cal.model.triangulate_many(uv, st)
+    ij = np.array([(k[1], k[2]) for k in keys], dtype=np.int64)
+    sp = cal.spacing_mm
+    shift = np.rint(np.median(b.xyz[:, :2] / sp - ij, axis=0)).astype(np.int64)
+    ij = ij + shift
+    nominal = np.column_stack([ij * sp, np.full(len(ij), float(z_mm))])
+    err = b.xyz - nominal
+    sig = b.sigma
+    return pd.DataFrame({
+        "x_mm": b.xyz[:, 0], "y_mm": b.xyz[:, 1], "z_mm": b.xyz[:, 2],
+        "n_views": b.n_views, "i": ij[:, 0], "j": ij[:, 1],
+        "X_mm": nominal[:, 0], "Y_mm": nominal[:, 1], "Z_mm": nominal[:, 2],
+        "dx_mm": err[:, 0], "dy_mm": err[:, 1], "dz_mm": err[:, 2],
+        "sigma_x_mm": sig[:, 0], "sigma_y_mm": sig[:, 1], "sigma_z_mm": sig[:, 2],
+        "rms_mm": b.rms,
+    })
+
+
+@app.command("check")
+def check_cmd(
+    cal_path: Annotated[Path, typer.Argument(metavar="CAL", help="Calibration JSON.")],
+    image: Annotated[Path, typer.Argument(help="Held-out target image.")],
+    z_mm: Annotated[float, typer.Option("--z-mm", help="Its depth (target frame), mm.")],
+    mla: MlaOpt,
+    out: Annotated[Path, typer.Option("--out", "-o", help="Dots table (CSV or .parquet).")],
+    camera: CameraOpt = None,
+    white: WhiteOpt = None,
+    origin_px: OriginOpt = None,
+) -> None:
+    """Triangulate the dots of a held-out target image (seed Chapter III.C check)."""
+    if not np.isfinite(z_mm):
+        raise PlenoptrackError("--z-mm must be finite")
+    check_output(out)
+    grid, cam = load_grid_camera(mla, camera)
+    cal = CalibrationFile.load(cal_path, grid)
+    img = read_image(image)
+    grid.check_image(img, image)
+    table = check_target(cal, img, grid, cam, z_mm=z_mm, white=_white(white, grid),
+                         origin_px=origin_px, source=image)
+    write_table(out, table)
+
+    def rms(c):
+        return float(np.sqrt(np.mean(table[c] ** 2)))
+
+    typer.echo(f"{len(table)} dots (median {int(table.n_views.median())} views): RMS error "
+               f"x {rms('dx_mm'):.4f}  y {rms('dy_mm'):.4f}  z {rms('dz_mm'):.4f} mm, "
+               f"mean z error {table.dz_mm.mean():+.4f} mm")
+    typer.echo(f"dots -> {out}")
+
+
+def register(root: typer.Typer) -> None:
+    root.add_typer(app, name="calibrate")
