@@ -60,6 +60,7 @@ class TargetImage:
     path: Path
     z_mm: float | None
     dots: pd.DataFrame | None = None  #: i, j, X_mm, Y_mm, Z_mm (non-planar targets)
+    image: np.ndarray | None = None  #: the image itself, when it is not read from ``path``
 
 
 def z_from_filename(name: str) -> float | None:
@@ -137,7 +138,7 @@ def measure_targets(
     cam = camera if camera is not None else grid.camera
     parts, skipped, stacks = [], {}, []
     for k, tg in enumerate(targets):
-        raw = read_image(tg.path)
+        raw = read_image(tg.path) if tg.image is None else np.asarray(tg.image, np.float32)
         grid.check_image(raw, tg.path)
         lf = decode(raw, grid, samples1d=samples1d, white=white, camera=cam, raw_path=tg.path)
         views = perspective_views(lf)

@@ -30,9 +30,9 @@ def _root() -> None:
 
 
 def _register() -> None:
-    from plenoptrack.cli import calibrate, lightfield, mla, simulate, theory
+    from plenoptrack.cli import calibrate, lightfield, locate, mla, simulate, theory
 
-    for module in (theory, simulate, mla, lightfield, calibrate):
+    for module in (theory, simulate, mla, lightfield, calibrate, locate):
         module.register(app)
 
 

@@ -1,0 +1,112 @@
+"""``plenoptrack locate``: 3D particles from one raw frame (seed perspective-shift method).
+
+Every parameter of seed Table 10 is an option with the seed's default (except
+``--z-lim``, which defaults to the calibrated depth range). Output: the particles table
+(DESIGN.md columns plus reprojection RMS and covariance sigmas), optionally the per-view
+particle images (``--images``) and plots (``--plot DIR``).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from plenoptrack.calibration.fit import CalibrationFile
+from plenoptrack.cli.common import check_output, load_grid_camera
+from plenoptrack.errors import PlenoptrackError
+from plenoptrack.io import read_image, write_table
+from plenoptrack.locate.perspective import LocateParams, locate
+
+
+def locate_cmd(
+    raw: Annotated[Path, typer.Argument(help="Raw plenoptic frame.")],
+    mla: Annotated[Path, typer.Option("--mla", "-m", help="Microlens grid (MLA JSON).")],
+    calibration: Annotated[Path, typer.Option("--calibration", "-c",
+                                              help="Calibration JSON.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Particles table (.csv or "
+                                      ".parquet).")],
+    method: Annotated[str, typer.Option(help="perspective (the seed's perspective-shift "
+                                        "method).")] = "perspective",
+    z_lim: Annotated[tuple[float, float] | None, typer.Option(
+        "--z-lim", help="Depth bounds MIN MAX, mm (default: the calibrated range).")] = None,
+    samples1d: Annotated[int, typer.Option(help="Aperture diameter of the views used.")] = 11,
+    radii: Annotated[tuple[float, float], typer.Option(
+        help="Particle-image radius MIN MAX, object mm.")] = (0.01, 2.0),
+    focal_length_mm: Annotated[float, typer.Option(
+        help="Main-lens focal length for the cluster size threshold, mm.")] = 105.0,
+    f_number: Annotated[float, typer.Option(help="Main-lens f-number (cluster threshold).")]
+    = 4.0,
+    eccentricity: Annotated[tuple[float, float], typer.Option(
+        help="Particle-image eccentricity MIN MAX.")] = (0.0, 0.8),
+    threshold_window: Annotated[int, typer.Option(
+        help="Averaging window subtracted before thresholding, view px.")] = 100,
+    cluster_planes: Annotated[int, typer.Option(help="Number of clustering planes.")] = 10,
+    min_views: Annotated[int, typer.Option(help="Least views a particle is found in.")] = 10,
+    restrict_shape: Annotated[tuple[float, float], typer.Option(
+        help="Allowed relative deviation of image area and eccentricity (inf = none).")]
+    = (math.inf, math.inf),
+    background: Annotated[Path | None, typer.Option(
+        help="Background image: views are divided by its views.")] = None,
+    centroid: Annotated[str, typer.Option(
+        help="Particle-image centroid: weighted (default) or binary (the seed's).")]
+    = "weighted",
+    size_method: Annotated[str, typer.Option(
+        help="In-plane area: contrast (default) or otsu (the seed's).")] = "contrast",
+    camera: Annotated[Path | None, typer.Option("--camera", help="Camera TOML.")] = None,
+    images_out: Annotated[Path | None, typer.Option(
+        "--images", help="Also write every particle image of every view (.csv/.parquet).")]
+    = None,
+    plot: Annotated[Path | None, typer.Option(
+        "--plot", help="Folder for centre_view.png and particles_3d.png.")] = None,
+    seed: Annotated[int, typer.Option(help="Random state of k-means.")] = 0,
+) -> None:
+    """Locate particles in 3D: position, in-plane size and shape, confidence (seed Ch. V)."""
+    if method != "perspective":
+        raise PlenoptrackError(f"--method {method!r} is not available (perspective)")
+    check_output(out)
+    if images_out is not None:
+        check_output(images_out)
+    if plot is not None and plot.exists() and not plot.is_dir():
+        raise PlenoptrackError("plot path exists and is not a folder", plot)
+    if size_method not in ("contrast", "otsu"):
+        raise PlenoptrackError(f"--size-method must be contrast or otsu, got {size_method!r}")
+    params = LocateParams(
+        z_lim_mm=z_lim, samples1d=samples1d, radii_mm=radii, focal_length_mm=focal_length_mm,
+        f_number=f_number, eccentricity=eccentricity, threshold_window_px=threshold_window,
+        cluster_planes=cluster_planes, min_views=min_views, restrict_shape=restrict_shape,
+        centroid=centroid, size_method=size_method, seed=seed)
+    params.validate()
+    grid, cam = load_grid_camera(mla, camera)
+    cal = CalibrationFile.load(calibration, grid)
+    img = read_image(raw)
+    grid.check_image(img, raw)
+    bg = None
+    if background is not None:
+        bg = read_image(background)
+        grid.check_image(bg, background)
+    try:
+        res = locate(img, grid, cal, camera=cam, background=bg, params=params, raw_path=raw)
+    except PlenoptrackError as exc:
+        raise PlenoptrackError(exc.reason, exc.path or raw) from None
+    for msg in res.info.get("warnings", []):
+        typer.echo(f"warning: {msg}", err=True)
+    write_table(out, res.particles)
+    if images_out is not None:
+        write_table(images_out, res.images)
+    if plot is not None:
+        from plenoptrack.lightfield import decode, perspective_views
+        from plenoptrack.plots import plot_particles
+
+        views = perspective_views(decode(img, grid, samples1d=samples1d, white=bg,
+                                         camera=cam))
+        plot_particles(plot, views, res.particles, model=cal.model)
+    i = res.info
+    typer.echo(f"{i['n_particles']} particles from {i['n_images']} particle images "
+               f"({i['n_unassigned']} unassigned) in {i['t_total_s']:.2f} s -> {out}")
+
+
+def register(app: typer.Typer) -> None:
+    app.command("locate")(locate_cmd)

@@ -1,0 +1,490 @@
+"""Depth from perspective: the seed's ``processImage`` (Chapter V, Appendix C Tables 9-15).
+
+One raw frame -> a particles table, in the seed's order:
+
+1. perspective views within the aperture (``samples1d``), optionally normalised by a
+   background (flat-field) image decoded the same way;
+2. particle images in every view (:func:`plenoptrack.segment.find_particle_images`,
+   Table 12): local-mean subtraction, Otsu, regions, radius/eccentricity limits,
+   sub-pixel centroids ``(u, v, s_m, t_m)``;
+3. while unassigned images remain and particles are being added:
+
+   a. shifted-plane k-means clustering of the unassigned images
+      (:func:`plenoptrack.locate.cluster.cluster_particle_images`, Table 13);
+   b. triangulation of each new particle through the volumetric calibration with
+      rejection of discrepant views (:meth:`LightFieldModel.triangulate_many`, Table 14);
+      rejected images go back to the unassigned pool;
+   c. confidence (Eq. 16);
+   d. adding missing images (Table 15): for every particle not seen in all views, from
+      the highest confidence down, the unassigned image of a missing view nearest the
+      particle's predicted ``(s, t)`` there is added when it lies within the allowable
+      radius; the particle is re-triangulated; repeated while images are added;
+
+4. in-plane size and shape from a small calibrated refocused patch using only the views
+   where the particle was found (:func:`plenoptrack.locate.shape.measure_shapes`).
+
+Coordinates: particle positions in the calibration's target frame (X with image columns,
+Y with image rows, Z away from the camera; mm). The nominal focal plane is taken as
+``Z = 0`` (the manifest convention) for the confidence's depth normalisation.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from plenoptrack.calibration.fit import CalibrationFile
+from plenoptrack.calibration.model import LightFieldModel
+from plenoptrack.camera import Camera, ThinLens
+from plenoptrack.errors import PlenoptrackError
+from plenoptrack.lightfield import Views, decode, perspective_views
+from plenoptrack.locate.cluster import cluster_particle_images
+from plenoptrack.locate.shape import DEFAULT_METHOD as SHAPE_DEFAULT
+from plenoptrack.locate.shape import SHAPE_COLUMNS, measure_shapes
+from plenoptrack.mla.grid import MicrolensGrid
+from plenoptrack.segment import find_particle_images
+
+__all__ = ["PARTICLE_COLUMNS", "LocateParams", "LocateResult", "locate", "locate_views"]
+
+#: columns of the particles table, in order
+PARTICLE_COLUMNS = [
+    "x_mm", "y_mm", "z_mm", "diameter_mm", "area_mm2", "major_mm", "minor_mm",
+    "eccentricity", "orientation_deg", "confidence", "n_views", "rms_mm",
+    "sigma_x_mm", "sigma_y_mm", "sigma_z_mm", "n_images_added",
+]
+
+
+@dataclass
+class LocateParams:
+    """User parameters of the perspective-shift method (seed Table 10 and additions).
+
+    Attributes
+    ----------
+    z_lim_mm : (float, float) or None
+        Depth bounds of the search, target frame, mm (seed ``zLim``, [-25, 25]). None
+        (default): the calibrated depth range -- the seed's default assumed a calibration
+        covering +-25 mm; bounds outside the calibrated volume are refused.
+    samples1d : int
+        Aperture diameter of the views used, in view offsets (seed ``samples1D``, 11).
+    radii_mm : (float, float)
+        Accepted particle-image radius, object space mm (seed ``radii``, 0.01-2).
+    focal_length_mm, f_number : float
+        Main lens, for the cluster size threshold (seed ``F`` 105, ``Fnum`` 4).
+    eccentricity : (float, float)
+        Accepted particle-image eccentricity (seed 0-0.8).
+    threshold_window_px : int
+        Averaging window subtracted before thresholding, view px (seed 100).
+    cluster_planes : int
+        Number of clustering planes, evenly spaced in z over ``z_lim_mm`` (seed 10).
+    min_views : int
+        Least number of views a particle must be found in (seed ``minNumViews``, 10).
+    restrict_shape : (float, float)
+        Allowed relative deviation of image area and eccentricity from the particle's
+        medians (seed ``restrictShape``, [inf, inf] = none).
+    centroid : {"weighted", "binary"}
+        Particle-image centroid (``"binary"`` is the seed's).
+    size_method : {"contrast", "otsu"}
+        In-plane area estimator (``"otsu"`` is the seed's).
+    add_radius_px : float
+        Allowable distance of an added image from its predicted position, view px (the
+        seed's "allowable radius"; it is also at least 6 x the particle's reprojection
+        RMS).
+    max_rounds : int
+        Most passes of the cluster / triangulate / add loop.
+    seed : int
+        Random state of k-means.
+    """
+
+    z_lim_mm: tuple[float, float] | None = None
+    samples1d: int = 11
+    radii_mm: tuple[float, float] = (0.01, 2.0)
+    focal_length_mm: float = 105.0
+    f_number: float = 4.0
+    eccentricity: tuple[float, float] = (0.0, 0.8)
+    threshold_window_px: int = 100
+    cluster_planes: int = 10
+    min_views: int = 10
+    restrict_shape: tuple[float, float] = (math.inf, math.inf)
+    centroid: str = "weighted"
+    size_method: str = SHAPE_DEFAULT
+    add_radius_px: float = 0.75
+    max_rounds: int = 5
+    seed: int = 0
+
+    def validate(self) -> None:
+        lo, hi = self.radii_mm
+        if not (0 <= lo < hi):
+            raise PlenoptrackError(f"--radii must satisfy 0 <= MIN < MAX, got {self.radii_mm}")
+        e0, e1 = self.eccentricity
+        if not (0 <= e0 < e1 <= 1):
+            raise PlenoptrackError(f"--eccentricity must satisfy 0 <= MIN < MAX <= 1, got "
+                                   f"{self.eccentricity}")
+        if self.samples1d < 1 or self.cluster_planes < 1 or self.min_views < 2:
+            raise PlenoptrackError("--samples1d and --cluster-planes must be >= 1 and "
+                                   "--min-views >= 2")
+        if self.threshold_window_px < 3:
+            raise PlenoptrackError(f"--threshold-window must be >= 3 px, got "
+                                   f"{self.threshold_window_px}")
+        if not (self.focal_length_mm > 0 and self.f_number > 0):
+            raise PlenoptrackError("--focal-length-mm and --f-number must be positive")
+        if self.centroid not in ("weighted", "binary"):
+            raise PlenoptrackError(f"--centroid must be weighted or binary, got "
+                                   f"{self.centroid!r}")
+        if self.z_lim_mm is not None and not (self.z_lim_mm[0] < self.z_lim_mm[1]):
+            raise PlenoptrackError(f"--z-lim must satisfy MIN < MAX, got {self.z_lim_mm}")
+
+
+@dataclass
+class LocateResult:
+    """Particles of one frame and how they were found.
+
+    Attributes
+    ----------
+    particles : DataFrame
+        One row per particle, :data:`PARTICLE_COLUMNS` (target frame, mm).
+    images : DataFrame
+        Every particle image of every view (:func:`find_particle_images` columns) plus
+        ``particle`` (row of ``particles``, -1 unassigned), ``used`` (kept by the
+        triangulation), ``res_s_mm, res_t_mm`` (calculated - measured, mm).
+    info : dict
+        Counts and timings.
+    """
+
+    particles: pd.DataFrame
+    images: pd.DataFrame
+    info: dict[str, Any] = field(default_factory=dict)
+
+
+def _model_of(calibration) -> LightFieldModel:
+    return calibration.model if isinstance(calibration, CalibrationFile) else calibration
+
+
+def locate(
+    raw: np.ndarray,
+    grid: MicrolensGrid,
+    calibration: CalibrationFile | LightFieldModel,
+    *,
+    camera: Camera | None = None,
+    background: np.ndarray | None = None,
+    params: LocateParams | None = None,
+    raw_path=None,
+) -> LocateResult:
+    """Locate particles in one raw plenoptic frame (seed ``processImage``).
+
+    Parameters
+    ----------
+    raw : ndarray (H, W)
+        Raw frame, ``[y_px, x_px]``.
+    grid : MicrolensGrid
+        The microlens grid the calibration was made with (checked).
+    calibration : CalibrationFile or LightFieldModel
+        Volumetric calibration (DLFC, VDW or thin lens).
+    camera : Camera, optional
+        Optics for the views' mm coordinates (default the grid's).
+    background : ndarray (H, W), optional
+        Background (flat-field) image: the views are divided by its views (seed
+        ``backgroundNormalization``).
+    params : LocateParams, optional
+        Table 10 parameters (defaults as the seed, see :class:`LocateParams`).
+
+    Returns
+    -------
+    LocateResult
+    """
+    params = params or LocateParams()
+    params.validate()
+    if isinstance(calibration, CalibrationFile):
+        calibration.check_grid(grid)
+    grid.check_image(raw, raw_path)
+    if background is not None:
+        grid.check_image(background, "background image")
+    cam = camera if camera is not None else grid.camera
+    lf = decode(raw, grid, samples1d=params.samples1d, white=background, camera=cam,
+                raw_path=raw_path)
+    return locate_views(perspective_views(lf), _model_of(calibration), params=params)
+
+
+def _depth_limits(model: LightFieldModel, z_lim) -> tuple[float, float]:
+    lo, hi = (float(q) for q in model.volume[2])
+    if z_lim is None:
+        return lo, hi
+    tol = 1e-6 + 0.02 * (hi - lo)
+    if z_lim[0] < lo - tol or z_lim[1] > hi + tol:
+        raise PlenoptrackError(f"--z-lim {z_lim[0]:g} {z_lim[1]:g} mm reaches outside the "
+                               f"calibrated depth range {lo:g} .. {hi:g} mm")
+    return float(z_lim[0]), float(z_lim[1])
+
+
+def confidence(n_views: np.ndarray, n_possible: int, d_mm: np.ndarray, z_mm: np.ndarray,
+               depth_mm: float, floor_mm: float) -> np.ndarray:
+    """Seed Eq. 16: ``C = (n_v / n_p) / (d / z_n)``.
+
+    ``d``: mean distance between measured and calculated ``(s, t)`` over the particle's
+    views, mm; ``z_n = |z| / depth``: the depth from the nominal focal plane (Z = 0)
+    normalised by the volume depth. ``|z|`` is floored at ``floor_mm`` (the depth
+    resolution): the seed's form is zero for every particle on the focal plane.
+    """
+    zn = np.maximum(np.abs(z_mm), floor_mm) / depth_mm
+    with np.errstate(divide="ignore", invalid="ignore"):
+        c = (np.asarray(n_views, float) / n_possible) * zn / np.maximum(d_mm, 1e-12)
+    return c
+
+
+def locate_views(views: Views, model: LightFieldModel, *,
+                 params: LocateParams | None = None) -> LocateResult:
+    """:func:`locate` on perspective views already computed."""
+    import time
+
+    params = params or LocateParams()
+    params.validate()
+    t0 = time.perf_counter()
+    info: dict[str, Any] = {}
+    cam = views.require_camera()
+    z_lo, z_hi = _depth_limits(model, params.z_lim_mm)
+    n_v = views.n_views
+    uv_views = views.uv_mm
+    images = find_particle_images(
+        views, threshold_window_px=params.threshold_window_px, radii_mm=params.radii_mm,
+        eccentricity=params.eccentricity, centroid=params.centroid)
+    dark = bool(images.attrs.get("dark", True))
+    info["n_images"] = len(images)
+    info["t_segment_s"] = time.perf_counter() - t0
+    images = images.reset_index(drop=True)
+    n_img = len(images)
+    owner = np.full(n_img, -1, dtype=np.int64)  # particle of each image
+    view_of = images["view"].to_numpy(np.int64) if n_img else np.zeros(0, np.int64)
+    st_img = images[["s_mm", "t_mm"]].to_numpy(float) if n_img else np.zeros((0, 2))
+    # particles as a (P, n_views) image-index matrix (-1: none)
+    members = np.zeros((0, n_v), dtype=np.int64)
+    lens = ThinLens(params.focal_length_mm, cam._need("main_lens", "magnification"))
+    z_planes = np.linspace(z_lo, z_hi, params.cluster_planes)
+    alphas = np.asarray(lens.alpha_from_z(z_planes), dtype=float)
+    if not (np.all(np.isfinite(alphas)) and np.all(alphas > 0)):
+        raise PlenoptrackError("the depth range includes planes with no real image")
+    if len(np.unique(alphas)) != len(alphas):
+        alphas = np.unique(alphas)
+    aperture = params.focal_length_mm / params.f_number
+    res = cam.resolution()
+    add_radius = params.add_radius_px * views.step_mm
+    tri = None
+    n_added_total = 0
+    cluster_info = []
+    t_cluster = t_tri = t_add = 0.0
+    for _round in range(params.max_rounds):
+        free = np.flatnonzero(owner < 0)
+        if len(free) < params.min_views:
+            break
+        tc = time.perf_counter()
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            cr = cluster_particle_images(images.iloc[free], alphas=alphas,
+                                         aperture_mm=aperture, min_views=params.min_views,
+                                         restrict_shape=params.restrict_shape,
+                                         seed=params.seed + _round)
+        for w in caught:
+            info.setdefault("warnings", []).append(str(w.message))
+        t_cluster += time.perf_counter() - tc
+        cluster_info.append({"k_initial": cr.k_initial, "k_final": cr.k_final,
+                             "n_particles": cr.n_particles, "n_unassigned": cr.n_unassigned})
+        if cr.n_particles == 0:
+            break
+        new = np.full((cr.n_particles, n_v), -1, dtype=np.int64)
+        lab = cr.labels
+        ok = lab >= 0
+        new[lab[ok], view_of[free[ok]]] = free[ok]
+        start = len(members)
+        members = np.vstack([members, new])
+        owner[free[ok]] = start + lab[ok]
+        # triangulate the new particles (Table 14); rejected images are released
+        tt = time.perf_counter()
+        tri = _triangulate(model, members, st_img, uv_views, owner, params.min_views,
+                           tri, rows=np.arange(start, len(members)))
+        t_tri += time.perf_counter() - tt
+        # add missing particle images (Table 15), repeated while images are added
+        ta = time.perf_counter()
+        for _ in range(5):
+            added, members, owner = _add_missing(model, members, owner, tri, view_of, st_img,
+                                                 uv_views, add_radius, res, z_lo, z_hi, n_v)
+            if not len(added):
+                break
+            n_added_total += int(sum(len(a) for a in added.values()))
+            tri = _triangulate(model, members, st_img, uv_views, owner, params.min_views,
+                               tri, rows=np.array(sorted(added), dtype=np.int64))
+        t_add += time.perf_counter() - ta
+        # particles too weakly seen or outside the limits release their images
+        _drop(tri, members, owner, params.min_views, z_lo, z_hi)
+    info.update(t_cluster_s=t_cluster, t_triangulate_s=t_tri, t_add_s=t_add,
+                rounds=cluster_info, n_images_added=n_added_total)
+    keep = np.flatnonzero((members >= 0).any(axis=1)) if len(members) else np.zeros(0, int)
+    ts = time.perf_counter()
+    particles, img_table = _tables(images, members, owner, keep, tri, model, views, res,
+                                   n_v, z_lo, z_hi, dark, params)
+    info["t_shape_s"] = time.perf_counter() - ts
+    info["t_total_s"] = time.perf_counter() - t0
+    info["n_particles"] = len(particles)
+    info["n_unassigned"] = int((img_table.particle < 0).sum()) if len(img_table) else 0
+    return LocateResult(particles, img_table, info)
+
+
+@dataclass
+class _Tri:
+    xyz: np.ndarray
+    cov: np.ndarray
+    rms: np.ndarray
+    d_mm: np.ndarray  # mean |calculated - measured| of the used views
+    n_used: np.ndarray
+    added: np.ndarray
+
+
+def _triangulate(model, members, st_img, uv_views, owner, min_views, tri, rows):
+    """(Re-)triangulate particles ``rows``; release the images the rejection drops."""
+    p_all, n_v = members.shape
+    if tri is None or len(tri.xyz) < p_all:
+        old = tri
+        tri = _Tri(np.full((p_all, 3), np.nan), np.full((p_all, 3, 3), np.nan),
+                   np.full(p_all, np.nan), np.full(p_all, np.nan), np.zeros(p_all, np.int64),
+                   np.zeros(p_all, np.int64))
+        if old is not None:
+            n = len(old.xyz)
+            tri.xyz[:n], tri.cov[:n], tri.rms[:n] = old.xyz, old.cov, old.rms
+            tri.d_mm[:n], tri.n_used[:n], tri.added[:n] = old.d_mm, old.n_used, old.added
+    rows = np.asarray(rows, dtype=np.int64)
+    rows = rows[(members[rows] >= 0).sum(axis=1) >= 2]
+    if not len(rows):
+        return tri
+    m = members[rows]
+    mask = m >= 0
+    st = np.where(mask[..., None], st_img[np.maximum(m, 0)], np.nan)
+    uv = np.broadcast_to(uv_views, (len(rows), n_v, 2)).copy()
+    b = model.triangulate_many(uv, st, mask, min_views=min(min_views, 3))
+    dropped = mask & ~b.used
+    rel = m[dropped]
+    owner[rel] = -1
+    members[rows] = np.where(b.used, m, -1)
+    tri.xyz[rows], tri.cov[rows], tri.rms[rows] = b.xyz, b.cov, b.rms
+    norm = np.hypot(b.residuals[..., 0], b.residuals[..., 1])
+    tri.d_mm[rows] = np.nanmean(np.where(b.used, norm, np.nan), axis=1)
+    tri.n_used[rows] = b.used.sum(axis=1)
+    return tri
+
+
+def _add_missing(model, members, owner, tri, view_of, st_img, uv_views, radius, res, z_lo,
+                 z_hi, n_v):
+    """Table 15: add unassigned images near the predicted (s, t) of missing views."""
+    from scipy.spatial import cKDTree
+
+    p_all = len(members)
+    free = np.flatnonzero(owner < 0)
+    added: dict[int, list[int]] = {}
+    if not len(free) or not p_all:
+        return added, members, owner
+    live = np.flatnonzero(np.isfinite(tri.xyz[:, 0]) & ((members >= 0).sum(axis=1) > 0))
+    if not len(live):
+        return added, members, owner
+    depth = max(z_hi - z_lo, 1e-9)
+    conf = confidence(tri.n_used[live], n_v, tri.d_mm[live], tri.xyz[live, 2], depth,
+                      res.dz_mm)
+    order = live[np.argsort(-np.nan_to_num(conf, nan=-1.0))]
+    missing = members[order] < 0  # (L, n_v)
+    li, vi = np.nonzero(missing)
+    if not len(li):
+        return added, members, owner
+    pred = model.project(tri.xyz[order[li]], uv_views[vi])
+    lim = np.maximum(radius, 6 * np.nan_to_num(tri.rms[order[li]], nan=0.0))
+    taken = np.zeros(len(owner), dtype=bool)
+    by_view: dict[int, tuple[cKDTree, np.ndarray]] = {}
+    for v in np.unique(view_of[free]):
+        idx = free[view_of[free] == v]
+        by_view[int(v)] = (cKDTree(st_img[idx]), idx)
+    # in order of confidence (li is grouped by particle in ``order``)
+    for n in range(len(li)):
+        v = int(vi[n])
+        if v not in by_view:
+            continue
+        tree, idx = by_view[v]
+        d, k = tree.query(pred[n], k=1)
+        if not np.isfinite(d) or d > lim[n]:
+            continue
+        img = int(idx[k])
+        if taken[img]:
+            cand = tree.query_ball_point(pred[n], lim[n])
+            cand = [c for c in cand if not taken[idx[c]]]
+            if not cand:
+                continue
+            img = int(idx[min(cand, key=lambda c: np.hypot(*(st_img[idx[c]] - pred[n])))])
+        p = int(order[li[n]])
+        taken[img] = True
+        members[p, v] = img
+        owner[img] = p
+        added.setdefault(p, []).append(img)
+    for p, imgs in added.items():
+        tri.added[p] += len(imgs)
+    return added, members, owner
+
+
+def _drop(tri, members, owner, min_views, z_lo, z_hi) -> np.ndarray:
+    """Dissolve particles seen in fewer than ``min_views`` views or outside the depth
+    limits; their images become unassigned. Returns the dissolved rows."""
+    n = (members >= 0).sum(axis=1)
+    z = tri.xyz[:, 2] if tri is not None else np.full(len(members), np.nan)
+    span = z_hi - z_lo
+    out = (n > 0) & ((n < min_views) | ~np.isfinite(z) | (z < z_lo - 0.02 * span)
+                     | (z > z_hi + 0.02 * span))
+    rows = np.flatnonzero(out)
+    for p in rows:
+        owner[members[p][members[p] >= 0]] = -1
+        members[p] = -1
+    return rows
+
+
+def _tables(images, members, owner, keep, tri, model, views, res, n_v, z_lo, z_hi, dark,
+            params):
+    """The particles table (with in-plane shape) and the per-image table."""
+    p = len(keep)
+    img = images.copy()
+    new_id = np.full(len(members) + 1, -1, dtype=np.int64)
+    new_id[keep] = np.arange(p)
+    img["particle"] = new_id[owner] if len(img) else np.zeros(0, np.int64)
+    img["used"] = img["particle"] >= 0
+    if p == 0:
+        particles = pd.DataFrame({c: pd.Series(dtype=float) for c in PARTICLE_COLUMNS})
+        particles["n_views"] = particles["n_views"].astype(np.int64)
+        particles["n_images_added"] = particles["n_images_added"].astype(np.int64)
+        img["res_s_mm"] = np.nan
+        img["res_t_mm"] = np.nan
+        return particles, img
+    xyz = tri.xyz[keep]
+    m = members[keep]
+    used = m >= 0
+    sig = np.sqrt(np.clip(np.diagonal(tri.cov[keep], axis1=1, axis2=2), 0, None))
+    # patch half-size from the largest bounding box of the particle's images (object mm)
+    bb = np.maximum(images.bbox_r1 - images.bbox_r0, images.bbox_c1 - images.bbox_c0)
+    bb = bb.to_numpy(float)
+    largest = np.nanmax(np.where(used, bb[np.maximum(m, 0)], np.nan), axis=1)
+    mag = abs(float(views.require_camera()._need("main_lens", "magnification")))
+    size_mm = 0.5 * largest * views.step_mm / mag * 1.6 + 2 * views.step_mm / mag
+    shapes = measure_shapes(views, model, xyz, used, size_mm=size_mm, dark=dark,
+                            method=params.size_method)
+    depth = max(z_hi - z_lo, 1e-9)
+    conf = confidence(tri.n_used[keep], n_v, tri.d_mm[keep], xyz[:, 2], depth, res.dz_mm)
+    particles = pd.DataFrame({
+        "x_mm": xyz[:, 0], "y_mm": xyz[:, 1], "z_mm": xyz[:, 2],
+        **{c: shapes[c].to_numpy() for c in SHAPE_COLUMNS},
+        "confidence": conf, "n_views": used.sum(axis=1).astype(np.int64),
+        "rms_mm": tri.rms[keep], "sigma_x_mm": sig[:, 0], "sigma_y_mm": sig[:, 1],
+        "sigma_z_mm": sig[:, 2], "n_images_added": tri.added[keep].astype(np.int64),
+    })[PARTICLE_COLUMNS]
+    # residuals of each assigned image
+    pid = img["particle"].to_numpy()
+    rs = np.full((len(img), 2), np.nan)
+    a = pid >= 0
+    if a.any():
+        calc = model.project(xyz[pid[a]], views.uv_mm[img["view"].to_numpy()[a]])
+        rs[a] = calc - img.loc[a, ["s_mm", "t_mm"]].to_numpy(float)
+    img["res_s_mm"], img["res_t_mm"] = rs[:, 0], rs[:, 1]
+    return particles, img
