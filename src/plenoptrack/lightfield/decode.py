@@ -16,6 +16,7 @@ and asking for millimetres raises the grid's clear error.
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 from dataclasses import dataclass, field
@@ -145,7 +146,7 @@ class ViewGeometry:
         return -effective_offsets(self.offsets_px, radius) * cam.uv_per_pixel_mm
 
 
-def _footprint_1d(step: float = 1.0 / 24) -> tuple[np.ndarray, np.ndarray]:
+def _footprint_1d(step: float = 1.0 / 64) -> tuple[np.ndarray, np.ndarray]:
     """Sampling footprint (x, weight) of one decoded sample along one sensor axis, px.
 
     A sample at a fractional position is a bilinear blend of the two neighbouring pixels,
@@ -154,7 +155,7 @@ def _footprint_1d(step: float = 1.0 / 24) -> tuple[np.ndarray, np.ndarray]:
     kernel, a smooth bump of half-width 1.5 px.
     """
     x = np.arange(-1.5 + step / 2, 1.5, step)
-    phi = (np.arange(32) + 0.5) / 32
+    phi = (np.arange(64) + 0.5) / 64
     w = np.zeros_like(x)
     for f in phi:
         w += (1 - f) * (np.abs(x + f) <= 0.5) + f * (np.abs(x + f - 1) <= 0.5)
@@ -180,7 +181,13 @@ def effective_offsets(offsets_px: np.ndarray, radius_px: float) -> np.ndarray:
         the outer ring of an 11-px aperture), which matters because a defocused point's
         image moves with ``u`` in proportion to its defocus.
     """
-    off = np.asarray(offsets_px, dtype=float).reshape(-1, 2)
+    off = np.ascontiguousarray(offsets_px, dtype=float).reshape(-1, 2)
+    return _effective_offsets_cached(off.tobytes(), float(radius_px)).copy()
+
+
+@functools.lru_cache(maxsize=32)
+def _effective_offsets_cached(off_bytes: bytes, radius_px: float) -> np.ndarray:
+    off = np.frombuffer(off_bytes, dtype=float).reshape(-1, 2)
     x, w = _footprint_1d()
     gx, gy = np.meshgrid(x, x)
     ww = np.outer(w, w)
