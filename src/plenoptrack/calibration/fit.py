@@ -266,7 +266,9 @@ def reconcile_planes(obs: pd.DataFrame, spacing_mm: float) -> pd.DataFrame:
 
 def _apply_dot_tables(obs: pd.DataFrame, targets: list[TargetImage],
                       spacing_mm: float) -> pd.DataFrame:
-    """Replace (X, Y, Z) by the per-dot tables of non-planar targets."""
+    """Replace (X, Y, Z) by the per-dot tables of non-planar targets (returns a new table;
+    ``obs`` is left as it was)."""
+    obs = obs.copy()
     for k, tg in enumerate(targets):
         if tg.dots is None:
             continue

@@ -91,8 +91,6 @@ def locate_cmd(
         res = locate(img, grid, cal, camera=cam, background=bg, params=params, raw_path=raw)
     except PlenoptrackError as exc:
         raise PlenoptrackError(exc.reason, exc.path or raw) from None
-    for msg in res.info.get("warnings", []):
-        typer.echo(f"warning: {msg}", err=True)
     write_table(out, res.particles)
     if images_out is not None:
         write_table(images_out, res.images)

@@ -286,8 +286,7 @@ def locate_views(views: Views, model: LightFieldModel, *,
                                          aperture_mm=aperture, min_views=params.min_views,
                                          restrict_shape=params.restrict_shape,
                                          seed=params.seed + _round)
-        for w in caught:
-            info.setdefault("warnings", []).append(str(w.message))
+        info.setdefault("cluster_warnings", []).extend(str(w.message) for w in caught)
         t_cluster += time.perf_counter() - tc
         cluster_info.append({"k_initial": cr.k_initial, "k_final": cr.k_final,
                              "n_particles": cr.n_particles, "n_unassigned": cr.n_unassigned})
@@ -328,6 +327,12 @@ def locate_views(views: Views, model: LightFieldModel, *,
     info["t_total_s"] = time.perf_counter() - t0
     info["n_particles"] = len(particles)
     info["n_unassigned"] = int((img_table.particle < 0).sum()) if len(img_table) else 0
+    if info["n_images"] and info["n_unassigned"] > 0.1 * info["n_images"]:
+        msg = (f"{info['n_unassigned']} of {info['n_images']} particle images were assigned "
+               f"to no particle ({info['n_particles']} particles found): the field may be "
+               f"too dense, or the images too irregular, to cluster reliably")
+        info.setdefault("warnings", []).append(msg)
+        warnings.warn(msg, stacklevel=2)
     return LocateResult(particles, img_table, info)
 
 
@@ -362,6 +367,20 @@ def _triangulate(model, members, st_img, uv_views, owner, min_views, tri, rows):
     st = np.where(mask[..., None], st_img[np.maximum(m, 0)], np.nan)
     uv = np.broadcast_to(uv_views, (len(rows), n_v, 2)).copy()
     b = model.triangulate_many(uv, st, mask, min_views=min(min_views, 3))
+    # mixed clusters (images of two particles that met at a clustering plane) leave a
+    # reprojection RMS far above the centroid noise: trim them to their largest
+    # consistent subset (drop the worst image while any is beyond 3 x the typical RMS)
+    known = np.concatenate([tri.rms[np.isfinite(tri.rms)], b.rms])
+    sig = model.view_sigma(uv_views)
+    ref = float(np.median(known))
+    if sig is not None:
+        ref = max(ref, float(np.median(sig)))
+    bad = np.flatnonzero(b.rms > 4 * ref)
+    if len(bad):
+        bb = model.triangulate_many(uv[bad], st[bad], mask[bad], k_sigma=0.0,
+                                    floor_mm=3 * ref, min_views=3)
+        for name in ("xyz", "cov", "residuals", "used", "rms", "converged"):
+            getattr(b, name)[bad] = getattr(bb, name)
     dropped = mask & ~b.used
     rel = m[dropped]
     owner[rel] = -1
