@@ -171,8 +171,14 @@ def read_json(path: str | os.PathLike) -> Any:
 
 
 def write_table(path: str | os.PathLike, table: pd.DataFrame) -> None:
-    """Write a table as CSV, or Parquet when the path ends in ``.parquet``, atomically."""
+    """Write a table as CSV, or Parquet when the path ends in ``.parquet``, atomically.
+
+    ``DataFrame.attrs`` (in-memory metadata, which Parquet would try to store as JSON) are
+    not written."""
     path = Path(path)
+    if table.attrs:
+        table = table.copy(deep=False)
+        table.attrs = {}
     with atomic_path(path) as tmp:
         if path.suffix.lower() == ".parquet":
             table.to_parquet(tmp, index=False)

@@ -417,8 +417,14 @@ def dot_table(obs: pd.DataFrame, min_views: int = 5):
 
 
 def diagnose(model: LightFieldModel, obs: pd.DataFrame, *, method: str, order: int = 3,
-             camera: Camera | None = None, heldout: bool = True) -> Diagnostics:
-    """Residuals by depth and view radius, and leave-one-plane-out triangulation errors."""
+             camera: Camera | None = None, heldout: bool = True,
+             max_heldout_dots: int | None = 150) -> Diagnostics:
+    """Residuals by depth and view radius, and leave-one-plane-out triangulation errors.
+
+    ``max_heldout_dots`` caps the dots triangulated per held-out plane (an even subsample
+    over the plane's (i, j) order, i.e. spread over the card; None: all). Triangulation
+    dominates the diagnostics' time, and 150 dots give each plane's RMS to about 6 %.
+    """
     xyz = obs[["X_mm", "Y_mm", "Z_mm"]].to_numpy(float)
     res = model.project(xyz, obs[["u_mm", "v_mm"]].to_numpy(float)) - obs[
         ["s_mm", "t_mm"]].to_numpy(float)
@@ -456,6 +462,10 @@ def diagnose(model: LightFieldModel, obs: pd.DataFrame, *, method: str, order: i
             _, truth, uv, st = dot_table(test)
             if len(truth) == 0:
                 continue
+            if max_heldout_dots is not None and len(truth) > max_heldout_dots:
+                pick = np.unique(np.linspace(0, len(truth) - 1, max_heldout_dots)
+                                 .round().astype(np.int64))
+                truth, uv, st = truth[pick], uv[pick], st[pick]
             b = m.triangulate_many(uv, st)
             e = b.xyz - truth
             rows.append({"Z_mm": float(zmed[k]), "n_dots": len(e),

@@ -1,7 +1,11 @@
 """3D particle location from perspective views (seed Chapter V).
 
+* :mod:`plenoptrack.locate.perspective` -- the seed's ``processImage``: :func:`locate`
+  (raw frame -> particles table) and :func:`locate_views`.
 * :mod:`plenoptrack.locate.cluster` -- shifted-plane k-means clustering of particle
   images into particles (seed Table 13).
+* :mod:`plenoptrack.locate.shape` -- in-plane size and shape from calibrated refocused
+  patches (seed Table 15).
 """
 
 from plenoptrack.locate.cluster import (
@@ -10,5 +14,15 @@ from plenoptrack.locate.cluster import (
     project_to_plane,
     size_thresholds,
 )
+from plenoptrack.locate.perspective import (
+    PARTICLE_COLUMNS,
+    LocateParams,
+    LocateResult,
+    locate,
+    locate_views,
+)
+from plenoptrack.locate.shape import measure_shapes
 
-__all__ = ["ClusterResult", "cluster_particle_images", "project_to_plane", "size_thresholds"]
+__all__ = ["PARTICLE_COLUMNS", "ClusterResult", "LocateParams", "LocateResult",
+           "cluster_particle_images", "locate", "locate_views", "measure_shapes",
+           "project_to_plane", "size_thresholds"]

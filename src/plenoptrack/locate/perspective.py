@@ -367,20 +367,6 @@ def _triangulate(model, members, st_img, uv_views, owner, min_views, tri, rows):
     st = np.where(mask[..., None], st_img[np.maximum(m, 0)], np.nan)
     uv = np.broadcast_to(uv_views, (len(rows), n_v, 2)).copy()
     b = model.triangulate_many(uv, st, mask, min_views=min(min_views, 3))
-    # mixed clusters (images of two particles that met at a clustering plane) leave a
-    # reprojection RMS far above the centroid noise: trim them to their largest
-    # consistent subset (drop the worst image while any is beyond 3 x the typical RMS)
-    known = np.concatenate([tri.rms[np.isfinite(tri.rms)], b.rms])
-    sig = model.view_sigma(uv_views)
-    ref = float(np.median(known))
-    if sig is not None:
-        ref = max(ref, float(np.median(sig)))
-    bad = np.flatnonzero(b.rms > 4 * ref)
-    if len(bad):
-        bb = model.triangulate_many(uv[bad], st[bad], mask[bad], k_sigma=0.0,
-                                    floor_mm=3 * ref, min_views=3)
-        for name in ("xyz", "cov", "residuals", "used", "rms", "converged"):
-            getattr(b, name)[bad] = getattr(bb, name)
     dropped = mask & ~b.used
     rel = m[dropped]
     owner[rel] = -1
@@ -416,31 +402,23 @@ def _add_missing(model, members, owner, tri, view_of, st_img, uv_views, radius, 
     pred = model.project(tri.xyz[order[li]], uv_views[vi])
     lim = np.maximum(radius, 6 * np.nan_to_num(tri.rms[order[li]], nan=0.0))
     taken = np.zeros(len(owner), dtype=bool)
-    by_view: dict[int, tuple[cKDTree, np.ndarray]] = {}
-    for v in np.unique(view_of[free]):
-        idx = free[view_of[free] == v]
-        by_view[int(v)] = (cKDTree(st_img[idx]), idx)
-    # in order of confidence (li is grouped by particle in ``order``)
-    for n in range(len(li)):
-        v = int(vi[n])
-        if v not in by_view:
+    # per view, all predictions at once; conflicts go to the more confident particle
+    # (``li`` follows ``order``, i.e. decreasing confidence)
+    for v in np.unique(vi):
+        fv = free[view_of[free] == v]
+        if not len(fv):
             continue
-        tree, idx = by_view[v]
-        d, k = tree.query(pred[n], k=1)
-        if not np.isfinite(d) or d > lim[n]:
-            continue
-        img = int(idx[k])
-        if taken[img]:
-            cand = tree.query_ball_point(pred[n], lim[n])
-            cand = [c for c in cand if not taken[idx[c]]]
-            if not cand:
+        sel = np.flatnonzero(vi == v)
+        d, k = cKDTree(st_img[fv]).query(pred[sel], k=1)
+        for n in sel[d <= lim[sel]]:
+            img = int(fv[k[np.searchsorted(sel, n)]])
+            if taken[img]:
                 continue
-            img = int(idx[min(cand, key=lambda c: np.hypot(*(st_img[idx[c]] - pred[n])))])
-        p = int(order[li[n]])
-        taken[img] = True
-        members[p, v] = img
-        owner[img] = p
-        added.setdefault(p, []).append(img)
+            p = int(order[li[n]])
+            taken[img] = True
+            members[p, v] = img
+            owner[img] = p
+            added.setdefault(p, []).append(img)
     for p, imgs in added.items():
         tri.added[p] += len(imgs)
     return added, members, owner

@@ -1,0 +1,178 @@
+"""Benchmark of depth from perspective (``plenoptrack locate``, issue 4 items 9-10).
+
+Part 1 (accuracy and speed, 1.7 MP): ``small_camera()`` (1600 x 1064 px, seed optics) with
+radial distortion k1 = 0.05 and tilt (3, -2) deg, calibrated as a user would (white image
+-> grid, 11 dot cards over z = -10 .. 10 mm -> DLFC; cached under
+``/tmp/plenoptrack_bench_locate``). Backlit spheres 0.5-1 mm, |z| <= 8 mm, rendered at 16
+rays per pixel with the rig's pose, several seeds, two densities (~40 in the full field, as
+the issue, and a sparser one). For both centroid modes it prints yield, ghosts, mean z error,
+sigma z, in-plane sigma (mm and as fractions of dz, dx from seed Eqs. 10-13), diameter MAE
+(mm and / dx) and seconds per frame of ``locate`` only (not rendering), per stage.
+
+Part 2 (speed, 29 MP): ``seed_camera()`` (6600 x 4400 px), 500 spheres, one frame at 4 rays
+per pixel. A DLFC for this sensor takes many minutes to render and fit, so the TIMING uses
+the exact micro-image grid (:func:`ideal_grid`) of an undistorted, untilted rig and a
+:class:`ThinLensModel` with identity pose; it says so in the output. Yield against the truth
+is printed as a sanity check of that timing.
+
+Usage::
+
+    python benchmarks/bench_locate.py [--seeds 1 2 3] [--skip-large]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from plenoptrack.calibration import ThinLensModel
+from plenoptrack.calibration.fit import CalibrationFile
+from plenoptrack.camera import Camera, ThinLens
+from plenoptrack.io import read_image, write_tiff
+from plenoptrack.locate.perspective import LocateParams, locate
+from plenoptrack.mla.grid import MicrolensGrid
+from plenoptrack.simulate import (
+    SphereField,
+    White,
+    ideal_grid,
+    random_spheres,
+    render,
+    seed_camera,
+    small_camera,
+)
+from plenoptrack.simulate.experiment import score_particles, simulated_calibration
+
+CACHE = Path(os.environ.get("PLENOPTRACK_BENCH_CACHE", "/tmp/plenoptrack_bench_locate"))
+TILT = (3.0, -2.0)
+STAGES = ("t_segment_s", "t_cluster_s", "t_triangulate_s", "t_add_s", "t_shape_s")
+
+
+def field_mm(cam: Camera) -> tuple[float, float]:
+    """Object-space width and height of the sensor's field, mm."""
+    mag = abs(cam.main_lens.magnification)
+    return (cam.sensor.width_px * cam.sensor.pixel_pitch_mm / mag,
+            cam.sensor.height_px * cam.sensor.pixel_pitch_mm / mag)
+
+
+def rig_1600() -> tuple[Camera, MicrolensGrid, CalibrationFile, np.ndarray]:
+    """The 1.7 MP distorted, tilted rig with its DLFC (calibrated once, then cached)."""
+    cam = small_camera()
+    cam = replace(cam, main_lens=replace(cam.main_lens, distortion_k1=0.05))
+    d = CACHE / "rig1600"
+    if not (d / "cal.json").exists():
+        t = time.perf_counter()
+        rig = simulated_calibration(cam, tilt_deg=TILT, z_range_mm=(-10.0, 10.0), planes=11)
+        d.mkdir(parents=True, exist_ok=True)
+        rig.grid.save(d / "mla.json")
+        write_tiff(d / "white.tif", rig.white)
+        rig.calibration.save(d / "cal.json")  # written last: marks the cache complete
+        print(f"calibrated the 1.7 MP rig in {time.perf_counter() - t:.1f} s -> {d}")
+    grid = MicrolensGrid.load(d / "mla.json")
+    return cam, grid, CalibrationFile.load(d / "cal.json", grid), read_image(d / "white.tif")
+
+
+def _fmt(v: float, d: int = 4) -> str:
+    return "nan" if not np.isfinite(v) else f"{v:.{d}f}"
+
+
+def part1(seeds: list[int]) -> None:
+    cam, grid, cal, white = rig_1600()
+    res = cam.resolution()
+    dz, dx = res.dz_mm, res.dx_mm
+    w, h = field_mm(cam)
+    print(f"\n== 1.7 MP rig {cam.sensor.width_px}x{cam.sensor.height_px}, k1 0.05, tilt "
+          f"{TILT}, DLFC z -10..10 mm (11 cards); dz {dz:.3f} mm, dx {dx:.4f} mm ==")
+    # warm-up (numba cache load / compilation is not counted in the per-frame times)
+    warm = random_spheres(5, ((-2.0, 2.0), (-2.0, 2.0), (-4.0, 4.0)), (0.5, 1.0), seed=0)
+    wimg = render(cam, SphereField(warm), rays_per_pixel=4, seed=0, tilt_deg=TILT).image
+    for cen in ("weighted", "binary"):
+        locate(wimg, grid, cal, background=white, params=LocateParams(centroid=cen))
+    densities = [("issue: 40 in the full field", 40, 0.5), ("sparse: 20 in 80 % of it", 20, 0.4)]
+    for label, n, frac in densities:
+        vol = ((-frac * w, frac * w), (-frac * h, frac * h), (-8.0, 8.0))
+        rows = {"weighted": [], "binary": []}
+        for seed in seeds:
+            truth = random_spheres(n, vol, (0.5, 1.0), seed=seed)
+            img = render(cam, SphereField(truth), rays_per_pixel=16, seed=100 + seed,
+                         tilt_deg=TILT).image
+            for cen in rows:
+                t = time.perf_counter()
+                r = locate(img, grid, cal, background=white, params=LocateParams(centroid=cen))
+                el = time.perf_counter() - t
+                s = score_particles(r.particles, truth)
+                e = s.errors["dz_mm"].to_numpy()
+                mad = 1.4826 * np.median(np.abs(e - np.median(e))) if len(e) else np.nan
+                rows[cen].append({**s.summary, "n_true": s.n_true, "n_found": s.n_found,
+                                  "n_matched": s.n_matched, "robust_sigma_z_mm": mad,
+                                  "n_dz_outliers": int((np.abs(e) > 0.3).sum()),
+                                  "t_s": el, **{k: r.info[k] for k in STAGES},
+                                  "sigma_xy_mm": float(np.hypot(s.summary["sigma_x_mm"],
+                                                                s.summary["sigma_y_mm"])
+                                                       / np.sqrt(2))})
+        print(f"\n-- density {label}, seeds {seeds} --")
+        for cen, rr in rows.items():
+            df = pd.DataFrame(rr)
+            m = df.mean(numeric_only=True)
+            per = ", ".join(f"{v:.2f}" for v in df["yield"])
+            print(f"[{cen}{' (default)' if cen == 'weighted' else ' (seed)'}] "
+                  f"yield {m['yield']:.3f} (per frame {per}), ghosts {m['ghosts']:.3f}")
+            print(f"    robust sigma z (1.4826 MAD) {m['robust_sigma_z_mm']:.4f} mm = "
+                  f"{m['robust_sigma_z_mm'] / dz:.4f} dz; |dz| > 0.3 mm: "
+                  f"{int(df['n_dz_outliers'].sum())} of {int(df['n_matched'].sum())} matched")
+            print(f"    mean z error {_fmt(m['mean_dz_mm'])} mm = {m['mean_dz_mm'] / dz:+.4f} dz"
+                  f" (target |.| <= 0.02);  sigma z {_fmt(m['sigma_z_mm'])} mm = "
+                  f"{m['sigma_z_mm'] / dz:.4f} dz (target <= 0.05)")
+            print(f"    in-plane sigma x {_fmt(m['sigma_x_mm'])} y {_fmt(m['sigma_y_mm'])} mm ="
+                  f" {m['sigma_x_mm'] / dx:.3f} / {m['sigma_y_mm'] / dx:.3f} dx (target <= 0.1);"
+                  f"  diameter MAE {_fmt(m['mae_diameter_mm'])} mm = "
+                  f"{m['mae_diameter_mm'] / dx:.3f} dx (target <= 0.5)")
+            stages = ", ".join(f"{k[2:-2]} {m[k]:.3f}" for k in STAGES)
+            print(f"    locate {m['t_s']:.2f} s/frame (max {df['t_s'].max():.2f}; target <= 1 s)"
+                  f"  [{stages}]")
+
+
+def part2() -> None:
+    cam = seed_camera()
+    w, h = field_mm(cam)
+    print(f"\n== 29 MP rig {cam.sensor.width_px}x{cam.sensor.height_px}, 500 spheres, 4 rays"
+          f"/pixel ==")
+    print("   TIMING ONLY: undistorted, untilted rig; exact grid (ideal_grid) and a "
+          "ThinLensModel with identity pose stand in for a DLFC (too slow to calibrate here)")
+    t = time.perf_counter()
+    grid = ideal_grid(cam)
+    white = render(cam, White(), noise=False, rays_per_pixel=4).image
+    truth = random_spheres(500, ((-0.45 * w, 0.45 * w), (-0.45 * h, 0.45 * h), (-8.0, 8.0)),
+                           (0.5, 1.0), seed=1)
+    img = render(cam, SphereField(truth), rays_per_pixel=4, seed=2).image
+    print(f"   rendering (white + frame) {time.perf_counter() - t:.1f} s")
+    vol = np.array([[-0.5 * w, 0.5 * w], [-0.5 * h, 0.5 * h], [-10.0, 10.0]])
+    model = ThinLensModel(ThinLens(cam.main_lens.focal_length_mm, cam.main_lens.magnification),
+                          np.zeros(3), np.zeros(3), vol)
+    t = time.perf_counter()
+    r = locate(img, grid, model, camera=cam, background=white)
+    el = time.perf_counter() - t
+    s = score_particles(r.particles, truth)
+    stages = ", ".join(f"{k[2:-2]} {r.info[k]:.2f}" for k in STAGES)
+    print(f"   locate {el:.2f} s/frame (target <= 5 s)  [{stages}]")
+    print(f"   (sanity: {s.n_found} found, yield {s.yield_:.3f}, ghosts {s.ghosts:.3f}, "
+          f"{r.info['n_images']} particle images, {r.info['n_unassigned']} unassigned)")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
+    ap.add_argument("--skip-large", action="store_true", help="skip the 29 MP timing")
+    a = ap.parse_args()
+    part1(a.seeds)
+    if not a.skip_large:
+        part2()
+
+
+if __name__ == "__main__":
+    main()

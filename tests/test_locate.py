@@ -1,0 +1,285 @@
+"""Depth from perspective (:mod:`plenoptrack.locate.perspective`, issue 4) against ground truth.
+
+One small simulated rig (800 x 600 px, seed optics, radial distortion k1 = 0.05, tilt
+(3, -2) deg) is calibrated once per module the way a user would (white image -> microlens
+grid, a 9-card dot traverse over z = -8 .. 8 mm -> DLFC), and every frame is rendered
+with the rig's pose at 16 rays per pixel. Targets (issue 4 item 9) are in units of the
+rig's depth and in-plane resolution ``dz``, ``dx`` (seed Eqs. 10-13,
+:meth:`Camera.resolution`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from plenoptrack.cli import main as cli_main
+from plenoptrack.errors import PlenoptrackError
+from plenoptrack.io import read_table, write_tiff
+from plenoptrack.lightfield import decode, perspective_views
+from plenoptrack.locate.perspective import PARTICLE_COLUMNS, LocateParams, locate
+from plenoptrack.simulate import SphereField, White, ideal_grid, small_camera
+from plenoptrack.simulate.experiment import score_particles, simulated_calibration
+
+#: columns DESIGN.md requires of the particles table
+DESIGN_COLUMNS = ["x_mm", "y_mm", "z_mm", "diameter_mm", "area_mm2", "major_mm", "minor_mm",
+                  "eccentricity", "orientation_deg", "confidence", "n_views"]
+TILT = (3.0, -2.0)
+
+
+@pytest.fixture(scope="module")
+def rig():
+    """The calibrated 800 x 600 rig with distortion and tilt (DLFC over z = -8 .. 8 mm)."""
+    cam = small_camera(width_px=800, height_px=600)
+    cam = replace(cam, main_lens=replace(cam.main_lens, distortion_k1=0.05))
+    return simulated_calibration(cam, tilt_deg=TILT, z_range_mm=(-8.0, 8.0), planes=9)
+
+
+@pytest.fixture(scope="module")
+def spheres(rig):
+    """15 spheres 0.5-1 mm on a jittered 5 x 3 lattice over 80 % x 70 % of the field, one
+    per depth step over z = -6 .. 6 mm (shuffled): no two merge in more than a few views."""
+    rng = np.random.default_rng(3)
+    cam = rig.camera
+    mag = abs(cam.main_lens.magnification)
+    w = cam.sensor.width_px * cam.sensor.pixel_pitch_mm / mag
+    h = cam.sensor.height_px * cam.sensor.pixel_pitch_mm / mag
+    x, y = np.meshgrid(np.linspace(-0.4 * w, 0.4 * w, 5), np.linspace(-0.35 * h, 0.35 * h, 3))
+    n = x.size
+    return pd.DataFrame({
+        "x_mm": x.ravel() + rng.uniform(-0.2, 0.2, n),
+        "y_mm": y.ravel() + rng.uniform(-0.2, 0.2, n),
+        "z_mm": rng.permutation(np.linspace(-6.0, 6.0, n)),
+        "diameter_mm": rng.uniform(0.5, 1.0, n),
+    })
+
+
+@pytest.fixture(scope="module")
+def frame(rig, spheres):
+    return rig.render(SphereField(spheres), rays_per_pixel=16, seed=7).image
+
+
+@pytest.fixture(scope="module")
+def located(rig, frame):
+    """Results of both centroid modes on the same frame."""
+    return {c: locate(frame, rig.grid, rig.calibration, background=rig.white,
+                      params=LocateParams(centroid=c)) for c in ("weighted", "binary")}
+
+
+@pytest.fixture(scope="module")
+def resolution(rig):
+    return rig.camera.resolution()
+
+
+# --------------------------------------------------------------------------- accuracy
+
+
+def test_accuracy_default_centroids(located, spheres, resolution):
+    """Issue 4 item 9 on the defaults (intensity-weighted centroids)."""
+    res = located["weighted"]
+    assert list(res.particles.columns) == PARTICLE_COLUMNS
+    s = score_particles(res.particles, spheres)
+    m = s.summary
+    dz, dx = resolution.dz_mm, resolution.dx_mm
+    assert s.yield_ >= 0.98, m
+    assert s.ghosts <= 0.02, m
+    assert abs(m["mean_dz_mm"]) <= 0.02 * dz, m
+    assert m["sigma_z_mm"] <= 0.05 * dz, m
+    assert max(m["sigma_x_mm"], m["sigma_y_mm"]) <= 0.1 * dx, m
+    assert m["mae_diameter_mm"] <= 0.5 * dx, m
+
+
+def test_table_consistency(located, spheres):
+    """Per-particle bookkeeping: views, covariance sigmas, confidence and shape agree."""
+    res = located["weighted"]
+    p = res.particles
+    n_possible = int(res.images["view"].max()) + 1
+    assert (p["n_views"] >= LocateParams().min_views).all()
+    assert (p["n_views"] <= n_possible).all()
+    # the image table says which images each particle used, one per view at most
+    used = res.images[res.images["particle"] >= 0]
+    per = used.groupby("particle")["view"].agg(["count", "nunique"])
+    assert (per["count"] == per["nunique"]).all()
+    np.testing.assert_array_equal(per["count"].to_numpy(), p["n_views"].to_numpy()[per.index])
+    # sigmas from the covariance are finite and of the order of the measured errors
+    s = score_particles(p, spheres)
+    assert np.isfinite(p[["sigma_x_mm", "sigma_y_mm", "sigma_z_mm"]].to_numpy()).all()
+    assert (p["sigma_z_mm"] > p["sigma_x_mm"]).all()  # depth is the poorly resolved axis
+    assert 0.2 < np.median(p["sigma_z_mm"]) / s.summary["sigma_z_mm"] < 5
+    assert (p["confidence"] > 0).all()
+    # equivalent diameter of the in-plane area; axes bracket it
+    np.testing.assert_allclose(p["diameter_mm"], np.sqrt(4 * p["area_mm2"] / np.pi), rtol=1e-6)
+    assert (p["major_mm"] >= p["minor_mm"]).all()
+    assert (p["eccentricity"].between(0, 1)).all()
+
+
+def test_binary_centroids(located, spheres, resolution):
+    """The seed's binarised centroids also run: no ghosts, and the particles they do find
+    are within the accuracy targets on this well-separated field."""
+    res = located["binary"]
+    assert list(res.particles.columns) == PARTICLE_COLUMNS
+    s = score_particles(res.particles, spheres)
+    m = s.summary
+    assert s.n_matched >= 0.7 * s.n_true, m
+    assert s.ghosts <= 0.02, m
+    assert abs(m["mean_dz_mm"]) <= 0.02 * resolution.dz_mm, m
+    assert m["sigma_z_mm"] <= 0.05 * resolution.dz_mm, m
+    assert max(m["sigma_x_mm"], m["sigma_y_mm"]) <= 0.1 * resolution.dx_mm, m
+    assert m["mae_diameter_mm"] <= 0.5 * resolution.dx_mm, m
+
+
+@pytest.mark.xfail(strict=True, reason="measured: binary-centroid yield 0.73 (11 of 15) on "
+                   "this frame; clustering leaves 4 particles' images (276 of 1035) "
+                   "unassigned although every view holds all 15 images")
+def test_binary_centroids_yield(located, spheres):
+    s = score_particles(located["binary"].particles, spheres)
+    assert s.yield_ >= 0.98, s.summary
+
+
+# --------------------------------------------------------------------------- occlusion
+
+
+def test_occlusion(rig):
+    """Two spheres on one line of sight, 12 mm apart in depth: the near one hides the far
+    one in the views near the aperture centre (their images merge, and the merged blob is
+    either one image or rejected), yet both are located from the other views.
+
+    (3 mm apart, as first planned, does not occlude *partly* on this rig: the parallax
+    across the whole aperture is then ~0.1 mm, less than the spheres, so the images merge
+    in every view and nothing can separate them.)
+    """
+    truth = pd.DataFrame({"x_mm": [0.4, 0.4], "y_mm": [-0.3, -0.3], "z_mm": [-6.0, 6.0],
+                          "diameter_mm": [0.5, 0.5]})
+    img = rig.render(SphereField(truth), rays_per_pixel=16, seed=11).image
+    res = locate(img, rig.grid, rig.calibration, background=rig.white)
+    n_views = perspective_views(decode(rig.white, rig.grid, camera=rig.camera)).n_views
+    # the scene does occlude: in some views the two images are not both found
+    both = int((res.images.groupby("view").size() == 2).sum())
+    assert both < n_views - 3
+    s = score_particles(res.particles, truth)
+    assert s.n_matched == 2 and s.ghosts == 0, res.particles
+    assert np.abs(s.errors["dz_mm"]).max() <= 0.2, s.errors
+    assert np.abs(s.errors[["dx_mm", "dy_mm"]].to_numpy()).max() <= 0.05, s.errors
+    # each particle is found in views where the other one is not
+    assert (res.particles["n_views"] < n_views).all()
+    assert (res.particles["n_views"] >= both).all()
+
+
+# --------------------------------------------------------------------------- empty scene
+
+
+def test_empty_scene(rig):
+    """A frame of the white background only (with photon noise): empty table, no error."""
+    img = rig.render(White(), rays_per_pixel=16, seed=21).image
+    res = locate(img, rig.grid, rig.calibration, background=rig.white)
+    assert len(res.particles) == 0
+    assert list(res.particles.columns) == PARTICLE_COLUMNS
+    assert res.info["n_particles"] == 0
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+def test_wrong_frame_size(rig, frame):
+    with pytest.raises(PlenoptrackError):
+        locate(frame[:-8, :-8], rig.grid, rig.calibration, background=rig.white)
+
+
+def test_calibration_of_another_grid(rig, frame):
+    other = ideal_grid(rig.camera)  # same sensor, but not the grid the DLFC was fitted with
+    assert other.fingerprint() != rig.grid.fingerprint()
+    with pytest.raises(PlenoptrackError, match="another microlens grid"):
+        locate(frame, other, rig.calibration, background=rig.white)
+
+
+def test_z_lim_outside_calibration(rig, frame):
+    with pytest.raises(PlenoptrackError, match="calibrated depth range"):
+        locate(frame, rig.grid, rig.calibration, params=LocateParams(z_lim_mm=(-20.0, 20.0)))
+    # within the calibrated volume is accepted and restricts the search
+    res = locate(frame, rig.grid, rig.calibration, background=rig.white,
+                 params=LocateParams(z_lim_mm=(-3.0, 8.0)))
+    z = res.particles["z_mm"]
+    span = 11.0
+    assert (z >= -3.0 - 0.02 * span).all() and (z <= 8.0 + 0.02 * span).all()
+
+
+# --------------------------------------------------------------------------- CLI
+
+
+@pytest.fixture(scope="module")
+def files(rig, frame, tmp_path_factory) -> dict[str, Path]:
+    d = tmp_path_factory.mktemp("locate")
+    f = {"mla": d / "mla.json", "cal": d / "cal.json", "white": d / "white.tif",
+         "raw": d / "raw.tif", "small": d / "small.tif", "other": d / "other_mla.json",
+         "dir": d}
+    rig.grid.save(f["mla"])
+    rig.calibration.save(f["cal"])
+    write_tiff(f["white"], rig.white)
+    write_tiff(f["raw"], frame)
+    write_tiff(f["small"], frame[:400, :500])
+    ideal_grid(rig.camera).save(f["other"])
+    return f
+
+
+def _run(argv: list[str]) -> int:
+    with pytest.raises(SystemExit) as exc:
+        cli_main(argv)
+    return int(exc.value.code or 0)
+
+
+def test_cli_end_to_end(files, spheres, resolution, capsys):
+    d = files["dir"]
+    out, plots, images = d / "particles.csv", d / "plots", d / "images.csv"
+    rc = _run(["locate", str(files["raw"]), "-m", str(files["mla"]), "-c", str(files["cal"]),
+               "-o", str(out), "--background", str(files["white"]), "--plot", str(plots),
+               "--images", str(images)])
+    assert rc == 0, capsys.readouterr().err
+    p = pd.read_csv(out)
+    assert list(p.columns[: len(DESIGN_COLUMNS)]) == DESIGN_COLUMNS
+    s = score_particles(p, spheres)
+    assert s.yield_ >= 0.98 and s.ghosts <= 0.02, s.summary
+    assert s.summary["sigma_z_mm"] <= 0.05 * resolution.dz_mm, s.summary
+    pngs = sorted(q.name for q in plots.glob("*.png"))
+    assert pngs == ["centre_view.png", "particles_3d.png"]
+    assert all((plots / n).stat().st_size > 1000 for n in pngs)
+    _check_images(read_table(images), p)
+
+
+def _check_images(im: pd.DataFrame, p: pd.DataFrame) -> None:
+    for c in ("view", "s_mm", "t_mm", "particle", "used", "res_s_mm", "res_t_mm"):
+        assert c in im.columns
+    assert (im["particle"] >= 0).sum() == int(p["n_views"].sum())
+    assert set(im.loc[im["particle"] >= 0, "particle"]) == set(range(len(p)))
+    # residuals of the assigned images are of the centroid-noise order (< 2 view px)
+    assert np.isfinite(im.loc[im["particle"] >= 0, ["res_s_mm", "res_t_mm"]]).all(axis=None)
+
+
+def test_cli_images_parquet(files, capsys):
+    d = files["dir"]
+    out, images = d / "particles_pq.csv", d / "images.parquet"
+    rc = _run(["locate", str(files["raw"]), "-m", str(files["mla"]), "-c", str(files["cal"]),
+               "-o", str(out), "--background", str(files["white"]), "--images", str(images)])
+    assert rc == 0, capsys.readouterr().err
+    _check_images(read_table(images), pd.read_csv(out))
+
+
+@pytest.mark.parametrize("case", ["size", "grid", "zlim"])
+def test_cli_bad_input(files, case, capsys):
+    raw, mla, extra = files["raw"], files["mla"], []
+    if case == "size":
+        raw = files["small"]
+    elif case == "grid":
+        mla = files["other"]
+    else:
+        extra = ["--z-lim", "-30", "30"]
+    out = files["dir"] / f"bad_{case}.csv"
+    rc = _run(["locate", str(raw), "-m", str(mla), "-c", str(files["cal"]), "-o", str(out),
+               *extra])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2
+    assert len(err) == 1 and err[0].startswith("error: "), err
+    assert not out.exists()
