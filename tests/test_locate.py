@@ -132,9 +132,6 @@ def test_binary_centroids(located, spheres, resolution):
     assert m["mae_diameter_mm"] <= 0.5 * resolution.dx_mm, m
 
 
-@pytest.mark.xfail(strict=True, reason="measured: binary-centroid yield 0.73 (11 of 15) on "
-                   "this frame; clustering leaves 4 particles' images (276 of 1035) "
-                   "unassigned although every view holds all 15 images")
 def test_binary_centroids_yield(located, spheres):
     s = score_particles(located["binary"].particles, spheres)
     assert s.yield_ >= 0.98, s.summary

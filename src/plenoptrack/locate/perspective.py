@@ -87,7 +87,10 @@ class LocateParams:
         Allowed relative deviation of image area and eccentricity from the particle's
         medians (seed ``restrictShape``, [inf, inf] = none).
     centroid : {"weighted", "binary"}
-        Particle-image centroid (``"binary"`` is the seed's).
+        Particle-image centroid (``"binary"`` is the seed's). The clustering's
+        single-point consistency tolerance follows the centroid noise: 0.1 T for the
+        weighted centroids, 0.2 T for the noisier binarised ones (with 0.1 T a third of
+        the particles of a sparse test field were left unclustered).
     size_method : {"contrast", "otsu"}
         In-plane area estimator (``"otsu"`` is the seed's).
     add_radius_px : float
@@ -285,7 +288,8 @@ def locate_views(views: Views, model: LightFieldModel, *,
             cr = cluster_particle_images(images.iloc[free], alphas=alphas,
                                          aperture_mm=aperture, min_views=params.min_views,
                                          restrict_shape=params.restrict_shape,
-                                         seed=params.seed + _round)
+                                         seed=params.seed + _round,
+                                         fit_tol=0.1 if params.centroid == "weighted" else 0.2)
         info.setdefault("cluster_warnings", []).extend(str(w.message) for w in caught)
         t_cluster += time.perf_counter() - tc
         cluster_info.append({"k_initial": cr.k_initial, "k_final": cr.k_final,
