@@ -443,36 +443,13 @@ def diagnose(model: LightFieldModel, obs: pd.DataFrame, *, method: str, order: i
         warnings.append(f"condition number {cond:.3g} is large: the fit is poorly "
                         f"constrained (too few planes or views for order {order}?)")
     planes = np.sort(obs.plane.unique())
-    rows = []
     if heldout:
-        zmed = obs.groupby("plane").Z_mm.median()
-        interior = [k for k in planes if zmed[k] not in (zmed.min(), zmed.max())]
-        for k in interior:
-            train = obs[obs.plane != k]
-            if train.plane.nunique() <= order + 1 and method != "thinlens":
-                warnings.append("too few planes for leave-one-plane-out checks at this order")
-                break
-            sub = train.copy()
-            sub.attrs = dict(obs.attrs)
-            if "stack_dots" in obs.attrs:
-                sd = obs.attrs["stack_dots"]
-                sub.attrs["stack_dots"] = sd[sd.plane != k]
-            m = fit_model(sub, method, order=order, camera=camera)
-            test = obs[obs.plane == k]
-            _, truth, uv, st = dot_table(test)
-            if len(truth) == 0:
-                continue
-            if max_heldout_dots is not None and len(truth) > max_heldout_dots:
-                pick = np.unique(np.linspace(0, len(truth) - 1, max_heldout_dots)
-                                 .round().astype(np.int64))
-                truth, uv, st = truth[pick], uv[pick], st[pick]
-            b = m.triangulate_many(uv, st)
-            e = b.xyz - truth
-            rows.append({"Z_mm": float(zmed[k]), "n_dots": len(e),
-                         "rms_x_mm": _rms(e[:, 0]), "rms_y_mm": _rms(e[:, 1]),
-                         "rms_z_mm": _rms(e[:, 2]), "mean_z_mm": float(e[:, 2].mean())})
-    ho = pd.DataFrame(rows, columns=["Z_mm", "n_dots", "rms_x_mm", "rms_y_mm", "rms_z_mm",
-                                     "mean_z_mm"])
+        ho, note = heldout_errors(obs, method, order=order, camera=camera,
+                                  max_dots=max_heldout_dots)
+        if note:
+            warnings.append(note)
+    else:
+        ho = heldout_errors(obs.iloc[:0], method, order=order, camera=camera)[0]
     summary = {
         "method": method, "order": order if method != "thinlens" else None,
         "n_planes": int(len(planes)), "n_observations": int(len(obs)),
@@ -488,6 +465,92 @@ def diagnose(model: LightFieldModel, obs: pd.DataFrame, *, method: str, order: i
             summary[f"heldout_rms_{a}_mm"] = float(np.sqrt(np.average(ho[f"rms_{a}_mm"]**2,
                                                                       weights=w)))
     return Diagnostics(by_depth, by_radius, ho, summary, warnings)
+
+
+def heldout_errors(obs: pd.DataFrame, method: str, *, order: int = 3,
+                   camera: Camera | None = None, planes=None,
+                   max_dots: int | None = 150) -> tuple[pd.DataFrame, str | None]:
+    """Leave-one-plane-out errors: each plane (default: every interior one) triangulated
+    with a model fitted without it.
+
+    Returns the table ``Z_mm, n_dots, rms_x_mm, rms_y_mm, rms_z_mm, mean_z_mm`` and a note
+    when there are too few planes for the check at this order. ``max_dots`` caps the dots
+    triangulated per plane (an even subsample over the card; None: all): 150 dots give a
+    plane's RMS to about 6 %.
+    """
+    cols = ["Z_mm", "n_dots", "rms_x_mm", "rms_y_mm", "rms_z_mm", "mean_z_mm"]
+    rows, note = [], None
+    if len(obs):
+        zmed = obs.groupby("plane").Z_mm.median()
+        if planes is None:
+            planes = [k for k in zmed.index if zmed[k] not in (zmed.min(), zmed.max())]
+        for k in planes:
+            train = obs[obs.plane != k]
+            if train.plane.nunique() <= order + 1 and method != "thinlens":
+                note = "too few planes for leave-one-plane-out checks at this order"
+                break
+            sub = train.copy()
+            sub.attrs = dict(obs.attrs)
+            if "stack_dots" in obs.attrs:
+                sd = obs.attrs["stack_dots"]
+                sub.attrs["stack_dots"] = sd[sd.plane != k]
+            m = fit_model(sub, method, order=order, camera=camera)
+            _, truth, uv, st = dot_table(obs[obs.plane == k])
+            if len(truth) == 0:
+                continue
+            if max_dots is not None and len(truth) > max_dots:
+                pick = np.unique(np.linspace(0, len(truth) - 1, max_dots).round()
+                                 .astype(np.int64))
+                truth, uv, st = truth[pick], uv[pick], st[pick]
+            e = m.triangulate_many(uv, st).xyz - truth
+            rows.append({"Z_mm": float(zmed[k]), "n_dots": len(e),
+                         "rms_x_mm": _rms(e[:, 0]), "rms_y_mm": _rms(e[:, 1]),
+                         "rms_z_mm": _rms(e[:, 2]), "mean_z_mm": float(e[:, 2].mean())})
+    return pd.DataFrame(rows, columns=cols), note
+
+
+def select_order(obs: pd.DataFrame, method: str, *, camera: Camera | None = None,
+                 candidates: tuple[int, ...] = (3, 4)) -> tuple[int, dict[int, float]]:
+    """Polynomial order with the smallest held-out error (``order="auto"``).
+
+    Two interior planes (nearest the 30 % and 70 % points of the depth range) are each
+    left out and triangulated; the score is the 3-D RMS error in units of the rig's
+    resolution, ``sqrt(mean((dx^2 + dy^2) / dx_r^2 + dz^2 / dz_r^2))`` when the camera
+    gives ``dx_r, dz_r`` (else mm). Orders that the planes cannot support (n_planes - 1
+    <= order + 1) are skipped; the seed's 3 wins ties. Radial lens distortion puts
+    degree-4 terms (``X^2 Z u``) into the light field that the cubic cannot represent; on
+    distorted rigs order 4 roughly halves the depth error (``tests/test_calibration.py``).
+    """
+    zmed = obs.groupby("plane").Z_mm.median().sort_values()
+    n = len(zmed)
+    if n < 4:
+        return candidates[0], {}
+    lo, hi = zmed.iloc[0], zmed.iloc[-1]
+    inner = zmed.iloc[1:-1]
+    picks = []
+    for f in (0.3, 0.7):
+        k = (inner - (lo + f * (hi - lo))).abs().idxmin()
+        if k not in picks:
+            picks.append(k)
+    try:
+        res = camera.resolution() if camera is not None else None
+        sx, sz = (res.dx_mm, res.dz_mm) if res is not None else (1.0, 1.0)
+    except PlenoptrackError:
+        sx, sz = 1.0, 1.0
+    scores: dict[int, float] = {}
+    for order in candidates:
+        if n - 1 <= order + 1:
+            continue
+        ho, note = heldout_errors(obs, method, order=order, camera=camera, planes=picks)
+        if note or not len(ho):
+            continue
+        w = ho.n_dots.to_numpy(float)
+        e2 = ((ho.rms_x_mm**2 + ho.rms_y_mm**2) / sx**2 + ho.rms_z_mm**2 / sz**2).to_numpy()
+        scores[order] = float(np.sqrt(np.average(e2, weights=w)))
+    if not scores:
+        return candidates[0], scores
+    best = min(scores, key=lambda o: (scores[o] * (1.0 if o == candidates[0] else 1.05), o))
+    return best, scores
 
 
 def _rms(q) -> float:
@@ -627,7 +690,7 @@ def calibrate(
     *,
     spacing_mm: float,
     method: str = "dlfc",
-    order: int = 3,
+    order: int | str = "auto",
     camera: Camera | None = None,
     samples1d: int = DEFAULT_SAMPLES1D,
     white: np.ndarray | None = None,
@@ -637,6 +700,10 @@ def calibrate(
     progress=None,
 ) -> tuple[CalibrationFile, Diagnostics, pd.DataFrame]:
     """The whole calibration: measure targets, fit, diagnose.
+
+    ``order``: polynomial order of DLFC/VDW (1-4), or ``"auto"`` (default): the seed's 3,
+    or 4 when it is measurably better on held-out planes (:func:`select_order`; DLFC only,
+    and only with at least 7 planes; VDW uses 3).
 
     Returns the calibration, its diagnostics and the dot observations.
     """
@@ -649,6 +716,11 @@ def calibrate(
     if cam is None:
         raise PlenoptrackError("no camera description: (u, v) and (s, t) in mm need the "
                                "optics (give --camera or an MLA file that carries one)")
+    auto = isinstance(order, str)
+    if auto and order != "auto":
+        raise PlenoptrackError(f"order must be 1-4 or 'auto', got {order!r}")
+    if auto:
+        order = 3
     if method != "thinlens":
         n_planes = len({(t.z_mm, t.path) for t in targets})
         if n_planes <= order + 1:
@@ -659,8 +731,13 @@ def calibrate(
                           samples1d=samples1d, white=white, origin_px=origin_px,
                           centroid=centroid, vdw=(method == "vdw"), progress=progress)
     obs.attrs["spacing_mm"] = spacing_mm
+    scores = {}
+    if auto and method == "dlfc":
+        order, scores = select_order(obs, method, camera=cam)
     model = fit_model(obs, method, order=order, camera=cam)
     diag = diagnose(model, obs, method=method, order=order, camera=cam, heldout=heldout)
+    if scores:
+        diag.summary["order_selection"] = {str(k): v for k, v in scores.items()}
     offsets = obs[["view", "du_px", "dv_px"]].drop_duplicates().sort_values("view")[
         ["du_px", "dv_px"]].to_numpy(float)
     cal = CalibrationFile(model, grid.fingerprint(), float(spacing_mm), int(samples1d),

@@ -60,7 +60,9 @@ def fit_cmd(
     spacing_mm: Annotated[float, typer.Option("--spacing-mm", help="Dot spacing, mm.")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Calibration JSON to write.")],
     method: Annotated[str, typer.Option(help="dlfc | vdw | thinlens.")] = "dlfc",
-    order: Annotated[int, typer.Option(help="Polynomial order (DLFC/VDW), 1-4.")] = 3,
+    order: Annotated[str, typer.Option(
+        help="Polynomial order (DLFC/VDW), 1-4, or auto: the seed's 3, or 4 when it is "
+        "better on held-out planes (DLFC, >= 7 planes).")] = "auto",
     camera: CameraOpt = None,
     white: WhiteOpt = None,
     samples1d: Annotated[int, typer.Option(help="Aperture diameter in view offsets (11 -> "
@@ -77,8 +79,10 @@ def fit_cmd(
     if method not in METHOD_NAMES:
         raise PlenoptrackError(f"--method must be one of {', '.join(METHOD_NAMES)}, "
                                f"got {method!r}")
-    if not 1 <= order <= 4:
-        raise PlenoptrackError(f"--order must be 1-4, got {order}")
+    if order != "auto":
+        if order not in ("1", "2", "3", "4"):
+            raise PlenoptrackError(f"--order must be 1-4 or auto, got {order}")
+        order = int(order)
     if centroid not in ("weighted", "binary"):
         raise PlenoptrackError(f"--centroid must be weighted or binary, got {centroid!r}")
     check_output(out)
@@ -96,6 +100,10 @@ def fit_cmd(
     s = diag.summary
     typer.echo(f"{method}: {s['n_planes']} planes, {s['n_dots']} dots, {s['n_views']} views, "
                f"{s['n_observations']} observations")
+    if s.get("order_selection"):
+        sel = ", ".join(f"order {k}: {v:.3f}" for k, v in s["order_selection"].items())
+        typer.echo(f"order {s['order']} chosen by held-out error ({sel}; in units of "
+                   f"dx, dz)")
     line = f"fit residual RMS {s['rms_residual_mm'] * 1e3:.2f} um (microlens plane)"
     if s.get("condition_number"):
         line += f", condition number {s['condition_number']:.3g}"
