@@ -111,16 +111,21 @@ def bench(size: str, folder: Path, methods: list[str]) -> dict[str, float]:
         obs = F.measure_targets(targets, grid, spacing_mm=spacing, camera=cam, white=white,
                                 vdw=(method == "vdw"))
         t1 = time.perf_counter()
-        model = F.fit_model(obs, method, camera=cam)
+        order, scores = (F.select_order(obs, method, camera=cam) if method == "dlfc"
+                         else (3, {}))  # what calibrate(order="auto") does
+        model = F.fit_model(obs, method, order=order, camera=cam)
         t2 = time.perf_counter()
-        diag = F.diagnose(model, obs, method=method, camera=cam)
+        diag = F.diagnose(model, obs, method=method, order=order, camera=cam)
         t3 = time.perf_counter()
         total = t3 - t0
         totals[method] = total
         s = diag.summary
         stages = ", ".join(f"{k} {v:.1f}" for k, v in TIMES.items())
-        print(f"-- {method}: total {total:.1f} s = measure {t1 - t0:.1f} ({stages}) + fit "
-              f"{t2 - t1:.2f} + held-out diagnostics {t3 - t2:.1f}")
+        sel = (" (auto: " + ", ".join(f"order {k} {v:.3f}" for k, v in scores.items()) + ")"
+               if scores else "")
+        print(f"-- {method} order {order}{sel}: total {total:.1f} s = measure {t1 - t0:.1f} "
+              f"({stages}) + order selection and fit {t2 - t1:.2f} + held-out diagnostics "
+              f"{t3 - t2:.1f}")
         print(f"   {s['n_dots']} dots, {s['n_observations']} observations, {s['n_views']} "
               f"views; fit residual {s['rms_residual_mm'] * 1e3:.2f} um")
         if "heldout_rms_z_mm" in s:

@@ -321,8 +321,11 @@ def locate_views(views: Views, model: LightFieldModel, *,
         t_add += time.perf_counter() - ta
         # particles too weakly seen or outside the limits release their images
         _drop(tri, members, owner, params.min_views, z_lo, z_hi)
+    n_ghosts = _drop_merged_ghosts(model, members, owner, tri, images, uv_views, cam, res,
+                                   z_lo, z_hi, n_v) if tri is not None else 0
     info.update(t_cluster_s=t_cluster, t_triangulate_s=t_tri, t_add_s=t_add,
-                rounds=cluster_info, n_images_added=n_added_total)
+                rounds=cluster_info, n_images_added=n_added_total,
+                n_merged_ghosts_removed=n_ghosts)
     keep = np.flatnonzero((members >= 0).any(axis=1)) if len(members) else np.zeros(0, int)
     ts = time.perf_counter()
     particles, img_table = _tables(images, members, owner, keep, tri, model, views, res,
@@ -426,6 +429,52 @@ def _add_missing(model, members, owner, tri, view_of, st_img, uv_views, radius, 
     for p, imgs in added.items():
         tri.added[p] += len(imgs)
     return added, members, owner
+
+
+def _drop_merged_ghosts(model, members, owner, tri, images, uv_views, cam, res, z_lo, z_hi,
+                        n_v, fraction: float = 0.8) -> int:
+    """Remove particles made of merged images of other particles.
+
+    Where the images of two particles touch in a view they form one region whose centroid
+    lies between them; in the views where this happens for both, the merged centroids are
+    mutually consistent and can be triangulated as a third, "virtual" particle. Such a
+    particle is recognised by its images: (nearly) every one of them lies within the
+    predicted image of some other, more confident particle (distance below the sum of the
+    two image radii), whereas a real particle, even one partly occluded, keeps clean views
+    of its own. Particles with more than ``fraction`` of their images overlapped so are
+    dissolved (their images become unassigned). Returns the number removed.
+    """
+    live = np.flatnonzero((members >= 0).any(axis=1) & np.isfinite(tri.xyz[:, 0]))
+    if len(live) < 2:
+        return 0
+    mag = abs(float(cam._need("main_lens", "magnification")))
+    rad = images["radius_mm"].to_numpy(float) * mag  # image radius on the microlens plane
+    st = images[["s_mm", "t_mm"]].to_numpy(float)
+    r_p = np.array([np.nanmedian(rad[members[p][members[p] >= 0]]) for p in live])
+    conf = confidence(tri.n_used[live], n_v, tri.d_mm[live], tri.xyz[live, 2],
+                      max(z_hi - z_lo, 1e-9), res.dz_mm)
+    pred = model.project(np.repeat(tri.xyz[live], n_v, axis=0),
+                         np.tile(uv_views, (len(live), 1))).reshape(len(live), n_v, 2)
+    removed = 0
+    order = np.argsort(np.nan_to_num(conf, nan=-1.0))  # least confident first
+    alive = np.ones(len(live), dtype=bool)
+    for a in order:
+        p = live[a]
+        imgs = members[p]
+        have = np.flatnonzero(imgs >= 0)
+        if not len(have):
+            continue
+        others = np.flatnonzero(alive & (np.arange(len(live)) != a) & (conf > conf[a]))
+        if not len(others):
+            continue
+        d = np.hypot(*(st[imgs[have]][None, :, :] - pred[others][:, have, :]).transpose(2, 0, 1))
+        overlapped = (d < (r_p[others][:, None] + rad[imgs[have]][None, :])).any(axis=0)
+        if overlapped.mean() > fraction:
+            owner[imgs[have]] = -1
+            members[p] = -1
+            alive[a] = False
+            removed += 1
+    return removed
 
 
 def _drop(tri, members, owner, min_views, z_lo, z_hi) -> np.ndarray:
