@@ -35,6 +35,7 @@ from plenoptrack.calibration import ThinLensModel
 from plenoptrack.calibration.fit import CalibrationFile
 from plenoptrack.camera import Camera, ThinLens
 from plenoptrack.io import read_image, write_tiff
+from plenoptrack.lightfield import decode, perspective_views
 from plenoptrack.locate.perspective import LocateParams, locate
 from plenoptrack.mla.grid import MicrolensGrid
 from plenoptrack.simulate import (
@@ -46,10 +47,11 @@ from plenoptrack.simulate import (
     seed_camera,
     small_camera,
 )
-from plenoptrack.simulate.experiment import score_particles, simulated_calibration
+from plenoptrack.simulate.experiment import clean_views, score_particles, simulated_calibration
 
 CACHE = Path(os.environ.get("PLENOPTRACK_BENCH_CACHE", "/tmp/plenoptrack_bench_locate"))
 TILT = (3.0, -2.0)
+MAG = -0.5  # nominal magnification of the benchmark rigs
 STAGES = ("t_segment_s", "t_cluster_s", "t_triangulate_s", "t_add_s", "t_shape_s")
 
 
@@ -101,14 +103,27 @@ def part1(seeds: list[int]) -> None:
             truth = random_spheres(n, vol, (0.5, 1.0), seed=seed)
             img = render(cam, SphereField(truth), rays_per_pixel=16, seed=100 + seed,
                          tilt_deg=TILT).image
+            if seed == seeds[0]:
+                uv = perspective_views(decode(img, grid, white=white)).uv_mm
+            # spheres with >= min_views views where their image touches no other's image
+            resolvable = clean_views(truth, cal.model, uv, magnification=MAG,
+                                     margin_mm=0.02) >= 10
             for cen in rows:
                 t = time.perf_counter()
                 r = locate(img, grid, cal, background=white, params=LocateParams(centroid=cen))
                 el = time.perf_counter() - t
                 s = score_particles(r.particles, truth)
+                s_res = score_particles(r.particles, truth[resolvable].reset_index(drop=True))
                 e = s.errors["dz_mm"].to_numpy()
                 mad = 1.4826 * np.median(np.abs(e - np.median(e))) if len(e) else np.nan
-                rows[cen].append({**s.summary, "n_true": s.n_true, "n_found": s.n_found,
+                e_res = s_res.errors
+                mad_res = (1.4826 * np.median(np.abs(e_res.dz_mm - e_res.dz_mm.median()))
+                           if len(e_res) else np.nan)
+                res_stats = {f"res_{k}": v for k, v in s_res.summary.items()}
+                rows[cen].append({**s.summary, **res_stats, "res_robust_sigma_z_mm": mad_res,
+                                  "n_true": s.n_true, "n_found": s.n_found,
+                                  "yield_resolvable": s_res.yield_,
+                                  "n_resolvable": int(resolvable.sum()),
                                   "n_matched": s.n_matched, "robust_sigma_z_mm": mad,
                                   "n_dz_outliers": int((np.abs(e) > 0.3).sum()),
                                   "t_s": el, **{k: r.info[k] for k in STAGES},
@@ -121,7 +136,9 @@ def part1(seeds: list[int]) -> None:
             m = df.mean(numeric_only=True)
             per = ", ".join(f"{v:.2f}" for v in df["yield"])
             print(f"[{cen}{' (default)' if cen == 'weighted' else ' (seed)'}] "
-                  f"yield {m['yield']:.3f} (per frame {per}), ghosts {m['ghosts']:.3f}")
+                  f"yield {m['yield']:.3f} (per frame {per}), ghosts {m['ghosts']:.3f}; "
+                  f"yield over the {m['n_resolvable']:.1f} of {m['n_true']:.0f} spheres with "
+                  f">= 10 clean views: {m['yield_resolvable']:.3f}")
             print(f"    robust sigma z (1.4826 MAD) {m['robust_sigma_z_mm']:.4f} mm = "
                   f"{m['robust_sigma_z_mm'] / dz:.4f} dz; |dz| > 0.3 mm: "
                   f"{int(df['n_dz_outliers'].sum())} of {int(df['n_matched'].sum())} matched")
@@ -132,6 +149,12 @@ def part1(seeds: list[int]) -> None:
                   f" {m['sigma_x_mm'] / dx:.3f} / {m['sigma_y_mm'] / dx:.3f} dx (target <= 0.1);"
                   f"  diameter MAE {_fmt(m['mae_diameter_mm'])} mm = "
                   f"{m['mae_diameter_mm'] / dx:.3f} dx (target <= 0.5)")
+            print(f"    over the resolvable spheres: mean z error {m['res_mean_dz_mm']:+.4f} mm "
+                  f"= {m['res_mean_dz_mm'] / dz:+.4f} dz; sigma z {m['res_sigma_z_mm']:.4f} mm = "
+                  f"{m['res_sigma_z_mm'] / dz:.4f} dz (robust {m['res_robust_sigma_z_mm'] / dz:.4f}"
+                  f" dz); in-plane sigma {m['res_sigma_x_mm'] / dx:.3f} / "
+                  f"{m['res_sigma_y_mm'] / dx:.3f} dx; diameter MAE "
+                  f"{m['res_mae_diameter_mm'] / dx:.3f} dx")
             stages = ", ".join(f"{k[2:-2]} {m[k]:.3f}" for k in STAGES)
             print(f"    locate {m['t_s']:.2f} s/frame (max {df['t_s'].max():.2f}; target <= 1 s)"
                   f"  [{stages}]")

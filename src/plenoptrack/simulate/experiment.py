@@ -23,7 +23,8 @@ from scipy.spatial import cKDTree
 
 from plenoptrack.camera import Camera
 
-__all__ = ["CalibratedRig", "Score", "score_particles", "simulated_calibration"]
+__all__ = ["CalibratedRig", "Score", "clean_views", "score_particles",
+           "simulated_calibration"]
 
 
 @dataclass
@@ -166,3 +167,31 @@ def score_particles(found: pd.DataFrame, truth: pd.DataFrame, *, match_mm: float
         "mean_diameter_error_mm": float(np.nanmean(dd)) if n_m else np.nan,
     }
     return Score(len(t), len(f), n_m, summary["yield"], summary["ghosts"], errors, summary)
+
+
+def clean_views(truth: pd.DataFrame, model, uv_mm: np.ndarray, *, magnification: float,
+                margin_mm: float = 0.0) -> np.ndarray:
+    """Number of views in which each sphere's image touches no other sphere's image.
+
+    Images are discs of radius ``|M| d / 2`` (+ ``margin_mm``) on the microlens plane at
+    ``model.project(centre, uv)`` for every view ``uv_mm`` (n_views, 2). A sphere with
+    fewer clean views than a locator's ``min_views`` cannot be separated from its
+    neighbours by any per-view segmentation: the issue's yield is also reported over the
+    spheres that have enough clean views (a property of the scene, not of the method).
+    """
+    xyz = truth[["x_mm", "y_mm", "z_mm"]].to_numpy(float)
+    r = 0.5 * abs(magnification) * truth["diameter_mm"].to_numpy(float) + margin_mm
+    n, v = len(xyz), len(uv_mm)
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    st = model.project(np.repeat(xyz, v, axis=0), np.tile(uv_mm, (n, 1))).reshape(n, v, 2)
+    clean = np.zeros(n, dtype=np.int64)
+    for m in range(v):
+        tree = cKDTree(st[:, m])
+        pairs = tree.query_pairs(2 * r.max())
+        bad = np.zeros(n, dtype=bool)
+        for i, j in pairs:
+            if np.hypot(*(st[i, m] - st[j, m])) < r[i] + r[j]:
+                bad[i] = bad[j] = True
+        clean += ~bad
+    return clean
