@@ -271,3 +271,32 @@ def test_flatten_nan_aware():
     out = flatten_views(img, 15)
     assert np.all(np.isnan(out[0, :, :10]))
     assert np.allclose(out[0, :, 10:], 0.0, atol=1e-6)
+
+
+def test_split_merged_touching_images(rig):
+    """Two touching discs form one region; split_merged=True cuts it at the neck into
+    two images with their own centroids near the disc centres; single discs and an
+    ellipse (eccentricity 0.95) are not cut; False (default) is the seed's behaviour (one region,
+    here rejected by the eccentricity limit, or one centroid between the two)."""
+    objs = [(30, 30, 5, 5), (30, 38.5, 5, 5),      # pair, centres 8.5 px apart (r = 5)
+            (80, 40, 4, 4), (86, 46, 4.5, 4.5),    # unequal diagonal pair, 8.5 px apart
+            (30, 110, 5, 5),                        # single disc
+            (80, 110, 8, 2.5)]                      # ellipse
+    img = disc_image((120, 150), objs)
+    views = synthetic_views(rig, img)
+    kw = {"mm_per_px": 0.1, "threshold_window_px": 61}
+    df = find_particle_images(views, eccentricity=(0.0, 1.0), split_merged=True, **kw)
+    got = df[df.view == 0][["row", "col"]].to_numpy()
+    truth = np.array([o[:2] for o in objs], dtype=float)
+    d, k = cKDTree(truth).query(got)
+    assert sorted(k) == list(range(len(objs)))  # one image per object, no extra pieces
+    assert d.max() < 0.8  # the cut leaves each piece's centroid near its disc centre
+    # the pieces are round enough to pass the default eccentricity limit
+    df = find_particle_images(views, split_merged=True, **kw)
+    assert len(df[df.view == 0]) == 5 and list(df.view) == sorted(df.view)
+    # seed behaviour: each pair is one region (centroid between the discs or rejected)
+    off = find_particle_images(views, eccentricity=(0.0, 1.0), **kw)
+    got = off[off.view == 0][["row", "col"]].to_numpy()
+    assert len(got) == 4
+    d, _ = cKDTree(truth).query(got)
+    assert np.sum(d > 2) == 2

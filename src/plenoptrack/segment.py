@@ -353,6 +353,136 @@ def _label_kernel(sig, thr, lab, counts):  # pragma: no cover - numba
 
 
 @njit(parallel=True, cache=True)
+def _split_kernel(lab, idx, view, bbox, h, min_piece, piece, count):  # pragma: no cover
+    """Split the regions ``idx`` (0-based label numbers) along the necks of their distance
+    transform: the h-maxima watershed of the Euclidean distance to the background.
+
+    Per region (in its bounding-box window): the distance of each pixel to the nearest
+    pixel outside the region; pixels are flooded from the highest distance down
+    (union-find, 8-connected); when two basins meet, the one with the lower peak is merged
+    into the other if its dynamic (peak - meeting level) is below ``h`` px or its area
+    below ``min_piece`` px, else they stay apart (the meeting pixel joins the neighbour
+    of the largest distance). Writes the piece number (1..k) of every pixel of the region
+    into ``piece`` and ``k`` into ``count[q]``."""
+    n_v, n_r, n_c = lab.shape
+    for q in prange(len(idx)):
+        i = idx[q]
+        L = i + 1
+        m = view[i]
+        r0, c0, r1, c1 = bbox[i, 0], bbox[i, 1], bbox[i, 2], bbox[i, 3]
+        hr = r1 - r0 + 1
+        wc = c1 - c0 + 1
+        npx = hr * wc
+        # pixels of the region (window coordinates) and the background of the window
+        # grown by one pixel (the outside of the window counts as background)
+        fg = np.empty(npx, dtype=np.int64)
+        nf = 0
+        for r in range(hr):
+            for c in range(wc):
+                if lab[m, r0 + r, c0 + c] == L:
+                    fg[nf] = r * wc + c
+                    nf += 1
+        fg = fg[:nf]
+        bg = np.empty((hr + 2) * (wc + 2), dtype=np.int64)
+        nb = 0
+        for r in range(-1, hr + 1):
+            for c in range(-1, wc + 1):
+                if r < 0 or c < 0 or r >= hr or c >= wc or lab[m, r0 + r, c0 + c] != L:
+                    bg[nb] = (r + 1) * (wc + 2) + (c + 1)
+                    nb += 1
+        dist = np.full(npx, -1.0)
+        for k in range(nf):
+            r = fg[k] // wc
+            c = fg[k] % wc
+            best = 1e30
+            for j in range(nb):
+                dr = bg[j] // (wc + 2) - 1 - r
+                dc = bg[j] % (wc + 2) - 1 - c
+                d2 = dr * dr + dc * dc
+                if d2 < best:
+                    best = d2
+            dist[fg[k]] = math.sqrt(best)
+        order = np.argsort(-dist[fg], kind="mergesort")
+        parent = np.full(npx, -1, dtype=np.int64)
+        peak = np.zeros(npx)
+        size = np.zeros(npx, dtype=np.int64)
+        for o in range(nf):
+            p = fg[order[o]]
+            e = dist[p]
+            r = p // wc
+            c = p % wc
+            parent[p] = p
+            peak[p] = e
+            size[p] = 1
+            # join the basin of the neighbour of the largest distance (steepest ascent),
+            # then test the other neighbouring basins
+            best = -1
+            best_d = -1.0
+            for dr in range(-1, 2):
+                for dc in range(-1, 2):
+                    rr = r + dr
+                    cc = c + dc
+                    if rr < 0 or cc < 0 or rr >= hr or cc >= wc or parent[rr * wc + cc] < 0:
+                        continue
+                    if (rr != r or cc != c) and dist[rr * wc + cc] > best_d:
+                        best_d = dist[rr * wc + cc]
+                        best = _find_root(parent, rr * wc + cc)
+            if best < 0:
+                continue
+            parent[p] = best
+            size[best] += 1
+            for dr in range(-1, 2):
+                for dc in range(-1, 2):
+                    rr = r + dr
+                    cc = c + dc
+                    if rr < 0 or cc < 0 or rr >= hr or cc >= wc or parent[rr * wc + cc] < 0:
+                        continue
+                    a = _find_root(parent, rr * wc + cc)
+                    b = _find_root(parent, p)
+                    if a == b:
+                        continue
+                    lo, hi = (a, b) if peak[a] < peak[b] else (b, a)
+                    if peak[lo] - e < h or size[lo] < min_piece:
+                        parent[lo] = hi
+                        size[hi] += size[lo]
+        # number the basins that remain
+        cnt = 0
+        lab_of = np.zeros(npx, dtype=np.int64)
+        for k in range(nf):
+            p = fg[k]
+            root = _find_root(parent, p)
+            if lab_of[root] == 0:
+                cnt += 1
+                lab_of[root] = cnt
+            piece[m, r0 + p // wc, c0 + p % wc] = lab_of[root]
+        count[q] = cnt
+
+
+@njit(parallel=True, cache=True)
+def _relabel_pieces(lab, piece, idx, view, bbox, first):  # pragma: no cover - numba
+    """Pieces 2..k of region ``idx[q]`` get labels ``first[q] + 1, ...``; piece 1 keeps
+    the region's label."""
+    for q in prange(len(idx)):
+        i = idx[q]
+        L = i + 1
+        m = view[i]
+        for r in range(bbox[i, 0], bbox[i, 2] + 1):
+            for c in range(bbox[i, 1], bbox[i, 3] + 1):
+                if lab[m, r, c] == L:
+                    k = piece[m, r, c]
+                    if k > 1:
+                        lab[m, r, c] = first[q] + k - 1
+
+
+@njit(cache=True)
+def _find_root(parent, x):  # pragma: no cover - numba
+    while parent[x] != x:
+        parent[x] = parent[parent[x]]
+        x = parent[x]
+    return x
+
+
+@njit(parallel=True, cache=True)
 def _offset_labels(lab, offsets):  # pragma: no cover - numba
     n_v, n_r, n_c = lab.shape
     for m in prange(n_v):
@@ -507,6 +637,43 @@ def region_moments(lab: np.ndarray, n: int | None = None,
             "orientation_deg": ori, "bbox": bbox, "peak": peak}
 
 
+#: A region is a candidate for splitting when its polar moment of inertia, relative to
+#: that of a disc of the same area, exceeds this (1 for a disc, 1.13 for an ellipse of
+#: eccentricity 0.8, 1.5 for two equal touching discs).
+_SPLIT_POLAR = 1.15
+#: Least dynamic of a distance-transform maximum (px) for it to mark its own particle.
+_SPLIT_H_PX = 1.0
+
+
+def _split_merged(lab: np.ndarray, n: int, props: dict, sig: np.ndarray,
+                  min_area_px: int) -> tuple[np.ndarray, int, dict]:
+    """Split regions that are touching particle images (see :func:`_split_kernel`).
+
+    Only regions whose normalised polar moment ``2 pi (mu_rr + mu_cc + 1/6) / area``
+    (the 1/6 px^2: the pixels' own second moment) exceeds :data:`_SPLIT_POLAR` are
+    examined. Pieces 2.. of a split region get new labels ``n + 1, ...``; the moments
+    are recomputed. Returns ``(lab, n, props)`` (``lab`` modified in place)."""
+    area = props["area_px"].astype(np.float64)
+    polar = 2.0 * np.pi * (props["mu_rr"] + props["mu_cc"] + 1.0 / 6.0) / np.maximum(area, 1)
+    cand = np.flatnonzero((polar > _SPLIT_POLAR) & (area >= 3 * min_area_px))
+    if not len(cand):
+        return lab, n, props
+    piece = np.empty(lab.shape, dtype=np.int32)
+    count = np.zeros(len(cand), dtype=np.int64)
+    _split_kernel(lab, cand.astype(np.int64), props["view"], props["bbox"],
+                  float(_SPLIT_H_PX), int(min_area_px), piece, count)
+    split = count > 1
+    if not split.any():
+        return lab, n, props
+    idx = cand[split]
+    first = n + np.concatenate([[0], np.cumsum(count[split] - 1)[:-1]])
+    _relabel_pieces(lab, piece, idx.astype(np.int64), props["view"], props["bbox"],
+                    first.astype(np.int64))
+    n = int(n + (count[split] - 1).sum())
+    return lab, n, region_moments(lab, n, sig)
+
+
+
 # ----------------------------------------------------------------------------- API
 
 
@@ -522,6 +689,7 @@ def find_particle_images(
     grow_px: int = 1,
     min_area_px: int = 4,
     min_snr: float = 10.0,
+    split_merged: bool = False,
 ) -> pd.DataFrame:
     """Particle images in every perspective view (seed Table 12).
 
@@ -559,6 +727,18 @@ def find_particle_images(
         background level of the view, and the least mean signal of a region in noise
         deviations of the background ring around it (default 10; opaque backlit spheres
         reach 25-40 on the simulator, noise blobs of an empty scene up to ~9).
+
+    split_merged : bool
+        Split regions that are two or more touching particle images into one region per
+        particle before the radius / eccentricity limits (default False: the seed's
+        behaviour). Only regions whose shape is far from a disc (normalised polar
+        moment of inertia > 1.15) are examined; they are cut along the necks of their
+        distance transform (h-maxima watershed, h = 1 px) and each piece gets its own
+        centroid, size and shape. Measured (``benchmarks/bench_locate.py``, 3 seeds):
+        dense field yield 0.74 -> 0.78 (weighted), sparse 0.83 -> 0.93, resolvable
+        spheres 1.0 either way. Off by default: images of two spheres that overlap
+        without a neck stay one region, and in ``tests/test_cluster.py`` (seed 2) such
+        left-over images then form a cluster of their own.
 
     Returns
     -------
@@ -626,6 +806,8 @@ def find_particle_images(
     if n == 0:
         return _empty(attrs)
     props = region_moments(lab, n, sig)
+    if split_merged:
+        lab, n, props = _split_merged(lab, n, props, sig, min_area_px)
     radius = np.sqrt(props["area_px"] / np.pi) * mm_per_px
     cand = np.flatnonzero((props["area_px"] >= min_area_px)
                           & (radius >= r_lo) & (radius <= r_hi)
@@ -669,5 +851,7 @@ def find_particle_images(
         "bbox_c1": bb[:, 3] + 1, "row_binary": row_b, "col_binary": col_b,
         "contrast": props["peak"][kept] - level[view],
     }, columns=COLUMNS)
+    if split_merged:  # pieces of split regions carry labels after all others
+        df = df.sort_values("view", kind="stable", ignore_index=True)
     df.attrs.update(attrs)
     return df

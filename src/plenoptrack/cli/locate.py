@@ -55,6 +55,10 @@ def locate_cmd(
     = "weighted",
     size_method: Annotated[str, typer.Option(
         help="In-plane area: contrast (default) or otsu (the seed's).")] = "contrast",
+    split_merged: Annotated[bool, typer.Option(
+        "--split-merged/--no-split-merged",
+        help="Split touching particle images along their necks (off: the seed's "
+        "segmentation).")] = True,
     camera: Annotated[Path | None, typer.Option("--camera", help="Camera TOML.")] = None,
     images_out: Annotated[Path | None, typer.Option(
         "--images", help="Also write every particle image of every view (.csv/.parquet).")]
@@ -77,7 +81,7 @@ def locate_cmd(
         z_lim_mm=z_lim, samples1d=samples1d, radii_mm=radii, focal_length_mm=focal_length_mm,
         f_number=f_number, eccentricity=eccentricity, threshold_window_px=threshold_window,
         cluster_planes=cluster_planes, min_views=min_views, restrict_shape=restrict_shape,
-        centroid=centroid, size_method=size_method, seed=seed)
+        centroid=centroid, size_method=size_method, split_merged=split_merged, seed=seed)
     params.validate()
     grid, cam = load_grid_camera(mla, camera)
     cal = CalibrationFile.load(calibration, grid)
