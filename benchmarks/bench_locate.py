@@ -31,17 +31,14 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from plenoptrack.calibration import ThinLensModel
 from plenoptrack.calibration.fit import CalibrationFile
-from plenoptrack.camera import Camera, ThinLens
+from plenoptrack.camera import Camera
 from plenoptrack.io import read_image, write_tiff
 from plenoptrack.lightfield import decode, perspective_views
 from plenoptrack.locate.perspective import LocateParams, locate
 from plenoptrack.mla.grid import MicrolensGrid
 from plenoptrack.simulate import (
     SphereField,
-    White,
-    ideal_grid,
     random_spheres,
     render,
     seed_camera,
@@ -62,21 +59,31 @@ def field_mm(cam: Camera) -> tuple[float, float]:
             cam.sensor.height_px * cam.sensor.pixel_pitch_mm / mag)
 
 
-def rig_1600() -> tuple[Camera, MicrolensGrid, CalibrationFile, np.ndarray]:
-    """The 1.7 MP distorted, tilted rig with its DLFC (calibrated once, then cached)."""
-    cam = small_camera()
-    cam = replace(cam, main_lens=replace(cam.main_lens, distortion_k1=0.05))
-    d = CACHE / "rig1600"
+def _cached_rig(name: str, cam: Camera, rays: int) -> tuple[MicrolensGrid, CalibrationFile,
+                                                             np.ndarray]:
+    """A distorted, tilted rig's grid, DLFC and white image (calibrated once, cached)."""
+    d = CACHE / name
     if not (d / "cal.json").exists():
         t = time.perf_counter()
-        rig = simulated_calibration(cam, tilt_deg=TILT, z_range_mm=(-10.0, 10.0), planes=11)
+        rig = simulated_calibration(cam, tilt_deg=TILT, z_range_mm=(-10.0, 10.0), planes=11,
+                                    rays_per_pixel=rays)
         d.mkdir(parents=True, exist_ok=True)
         rig.grid.save(d / "mla.json")
         write_tiff(d / "white.tif", rig.white)
         rig.calibration.save(d / "cal.json")  # written last: marks the cache complete
-        print(f"calibrated the 1.7 MP rig in {time.perf_counter() - t:.1f} s -> {d}")
+        print(f"calibrated the {name} rig in {time.perf_counter() - t:.1f} s -> {d}")
     grid = MicrolensGrid.load(d / "mla.json")
-    return cam, grid, CalibrationFile.load(d / "cal.json", grid), read_image(d / "white.tif")
+    return grid, CalibrationFile.load(d / "cal.json", grid), read_image(d / "white.tif")
+
+
+def _distorted(cam: Camera) -> Camera:
+    return replace(cam, main_lens=replace(cam.main_lens, distortion_k1=0.05))
+
+
+def rig_1600() -> tuple[Camera, MicrolensGrid, CalibrationFile, np.ndarray]:
+    """The 1.7 MP distorted, tilted rig with its DLFC (calibrated once, then cached)."""
+    cam = _distorted(small_camera())
+    return (cam, *_cached_rig("rig1600", cam, 16))
 
 
 def _fmt(v: float, d: int = 4) -> str:
@@ -160,31 +167,37 @@ def part1(seeds: list[int]) -> None:
                   f"  [{stages}]")
 
 
-def part2() -> None:
-    cam = seed_camera()
+def part2(seeds: list[int]) -> None:
+    """The seed's sensor: 6600 x 4400, distortion + tilt, DLFC (cards at 4 rays/pixel)."""
+    cam = _distorted(seed_camera())
+    grid, cal, white = _cached_rig("rig6600", cam, 4)
+    res = cam.resolution()
+    dz, dx = res.dz_mm, res.dx_mm
     w, h = field_mm(cam)
-    print(f"\n== 29 MP rig {cam.sensor.width_px}x{cam.sensor.height_px}, 500 spheres, 4 rays"
-          f"/pixel ==")
-    print("   TIMING ONLY: undistorted, untilted rig; exact grid (ideal_grid) and a "
-          "ThinLensModel with identity pose stand in for a DLFC (too slow to calibrate here)")
-    t = time.perf_counter()
-    grid = ideal_grid(cam)
-    white = render(cam, White(), noise=False, rays_per_pixel=4).image
-    truth = random_spheres(500, ((-0.45 * w, 0.45 * w), (-0.45 * h, 0.45 * h), (-8.0, 8.0)),
-                           (0.5, 1.0), seed=1)
-    img = render(cam, SphereField(truth), rays_per_pixel=4, seed=2).image
-    print(f"   rendering (white + frame) {time.perf_counter() - t:.1f} s")
-    vol = np.array([[-0.5 * w, 0.5 * w], [-0.5 * h, 0.5 * h], [-10.0, 10.0]])
-    model = ThinLensModel(ThinLens(cam.main_lens.focal_length_mm, cam.main_lens.magnification),
-                          np.zeros(3), np.zeros(3), vol)
-    t = time.perf_counter()
-    r = locate(img, grid, model, camera=cam, background=white)
-    el = time.perf_counter() - t
-    s = score_particles(r.particles, truth)
-    stages = ", ".join(f"{k[2:-2]} {r.info[k]:.2f}" for k in STAGES)
-    print(f"   locate {el:.2f} s/frame (target <= 5 s)  [{stages}]")
-    print(f"   (sanity: {s.n_found} found, yield {s.yield_:.3f}, ghosts {s.ghosts:.3f}, "
-          f"{r.info['n_images']} particle images, {r.info['n_unassigned']} unassigned)")
+    print(f"\n== 29 MP rig {cam.sensor.width_px}x{cam.sensor.height_px}, k1 0.05, tilt {TILT}, "
+          f"DLFC ({cal.method} order {cal.order}) ==")
+    for n, rays in ((40, 16), (500, 4)):
+        for seed in (seeds[:2] if n == 40 else seeds[:1]):
+            truth = random_spheres(n, ((-0.45 * w, 0.45 * w), (-0.45 * h, 0.45 * h),
+                                       (-8.0, 8.0)), (0.5, 1.0), seed=seed)
+            img = render(cam, SphereField(truth), rays_per_pixel=rays, seed=200 + seed,
+                         tilt_deg=TILT).image
+            for cen in ("weighted", "binary"):
+                t = time.perf_counter()
+                r = locate(img, grid, cal, background=white, params=LocateParams(centroid=cen))
+                el = time.perf_counter() - t
+                s = score_particles(r.particles, truth)
+                m = s.summary
+                e = s.errors["dz_mm"].to_numpy()
+                mad = 1.4826 * np.median(np.abs(e - np.median(e))) if len(e) else np.nan
+                stages = ", ".join(f"{k[2:-2]} {r.info[k]:.2f}" for k in STAGES)
+                print(f"[{n} spheres, {rays} rays/px, seed {seed}, {cen}] yield {s.yield_:.3f}, "
+                      f"ghosts {s.ghosts:.3f}, mean z {m['mean_dz_mm'] / dz:+.4f} dz, sigma z "
+                      f"{m['sigma_z_mm'] / dz:.4f} dz (robust {mad / dz:.4f}), in-plane "
+                      f"{m['sigma_x_mm'] / dx:.3f} / {m['sigma_y_mm'] / dx:.3f} dx, diameter "
+                      f"MAE {m['mae_diameter_mm'] / dx:.3f} dx")
+                print(f"    locate {el:.2f} s/frame (target <= {'5' if n == 500 else '-'} s)"
+                      f"  [{stages}]")
 
 
 def main() -> None:
@@ -194,7 +207,7 @@ def main() -> None:
     a = ap.parse_args()
     part1(a.seeds)
     if not a.skip_large:
-        part2()
+        part2(a.seeds)
 
 
 if __name__ == "__main__":

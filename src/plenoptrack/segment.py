@@ -789,7 +789,8 @@ def find_particle_images(
 
     sig = flatten_views(imgs, int(threshold_window_px))
     if dark is None:
-        sub = sig[:, ::3, ::3]
+        step = max(3, int(np.sqrt(sig.size / 2e6)))  # ~2 million values suffice
+        sub = sig[:, ::step, ::step]
         vals = sub[np.isfinite(sub)].astype(np.float64)
         dark = bool(np.mean((vals - vals.mean()) ** 3) < 0) if len(vals) > 2 else True
     if dark:

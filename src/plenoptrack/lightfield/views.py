@@ -272,6 +272,19 @@ class Views(ViewGeometry):
         return int(hit[0])
 
 
+def _cached_resampler(grid: MicrolensGrid, step_px: float | None) -> Resampler:
+    """:meth:`Resampler.for_grid`, kept on the grid object (per step and lattice
+    fingerprint), so that a sequence of frames decoded with one grid builds the weights
+    once (0.5 s for a 6600 x 4400 hexagonal grid)."""
+    step = default_step_px(grid) if step_px is None else float(step_px)
+    key = (grid.fingerprint(), round(step, 9))
+    cache = grid.__dict__.setdefault("_resampler_cache", {})
+    if key not in cache:
+        cache.clear()
+        cache[key] = Resampler.for_grid(grid, step)
+    return cache[key]
+
+
 def perspective_views(lf: LightField, *, step_px: float | None = None,
                       resampler: Resampler | None = None) -> Views:
     """Resample a decoded light field onto square, sensor-aligned view images.
@@ -293,7 +306,7 @@ def perspective_views(lf: LightField, *, step_px: float | None = None,
         ``images`` of shape ``(n_views, n_rows, n_cols)`` float32, indexed
         ``[view, row (t), col (s)]``.
     """
-    rs = resampler if resampler is not None else Resampler.for_grid(lf.grid, step_px)
+    rs = resampler if resampler is not None else _cached_resampler(lf.grid, step_px)
     imgs = rs.apply(lf.samples)
     return Views(images=imgs, offsets_px=lf.offsets_px.copy(), x0_px=rs.x0_px, y0_px=rs.y0_px,
                  step_px=rs.step_px, grid=lf.grid, camera=lf.camera, native=lf)
