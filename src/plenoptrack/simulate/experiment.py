@@ -67,7 +67,7 @@ def simulated_calibration(
     spacing_mm: float = 0.8,
     dot_diameter_mm: float = 0.4,
     method: str = "dlfc",
-    order: int = 3,
+    order: int | str = "auto",
     tilt_deg: tuple[float, float] = (0.0, 0.0),
     translation_mm: tuple[float, float, float] = (0.0, 0.0, 0.0),
     rays_per_pixel: int = 16,
