@@ -111,3 +111,21 @@ def test_too_few_planes_and_rank_deficiency_are_clear_errors():
     xyz2, uv2 = np.vstack([xyz2, xyz2 + [0, 0, 5.0]]), np.vstack([uv, uv])
     with pytest.raises(PlenoptrackError, match="rank deficient"):
         DLFC.fit(xyz2, uv2, np.vstack([st, st]), order=2)
+
+
+def test_per_view_reduction_matches_full_evaluation():
+    """Triangulation evaluates the DLFC through few aperture points: reducing the 5-input
+    polynomial once per view gives the same values and (X, Y, Z) derivatives."""
+    xyz, uv = _dot_cards(np.arange(-20, 21, 5.0))
+    cal = DLFC.fit(xyz, uv, _distorted_lightfield(xyz, uv), order=4)
+    rng = np.random.default_rng(5)
+    views = np.unique(uv, axis=0)
+    pts = rng.uniform([-7, -7, -18], [7, 7, 18], (40, 3))
+    head = np.repeat(pts, len(views), axis=0)
+    tail = np.tile(views, (40, 1))
+    v_full, j_full = cal.poly.evaluate(np.column_stack([head, tail]), jacobian=3)
+    v_red, j_red = cal.poly.evaluate_fixed_tail(head, tail)
+    np.testing.assert_allclose(v_red, v_full, atol=1e-12)
+    np.testing.assert_allclose(j_red, j_full, atol=1e-12)
+    v2, j2 = cal.project_and_jacobian(head, tail)  # the path triangulation takes
+    np.testing.assert_allclose(v2, v_full, atol=1e-12)

@@ -101,6 +101,9 @@ class DLFC(LightFieldModel):
         xyz = np.atleast_2d(np.asarray(xyz, dtype=float))
         uv = np.atleast_2d(np.asarray(uv, dtype=float))
         n = max(len(xyz), len(uv))
+        if n >= 2048:  # many points through few views: reduce the polynomial per view
+            return self.poly.evaluate_fixed_tail(np.broadcast_to(xyz, (n, 3)),
+                                                 np.broadcast_to(uv, (n, 2)))
         x = np.column_stack([np.broadcast_to(xyz, (n, 3)), np.broadcast_to(uv, (n, 2))])
         return self.poly.evaluate(x, jacobian=3)
 

@@ -79,6 +79,48 @@ def exponents(n_in: int, order: int) -> np.ndarray:
 
 
 @njit(cache=True, parallel=True)
+def _eval_jac_grouped(q, group, red, exps, inv_scale):  # pragma: no cover - numba
+    """Values (N, n_out) and d out / d q (N, n_out, n_in) of per-group polynomials: row r
+    uses the coefficients ``red[group[r]]`` (n_terms, n_out) on the monomials ``exps``
+    (n_terms, n_in) of its normalised inputs ``q[r]``."""
+    n, n_in = q.shape
+    n_terms = exps.shape[0]
+    n_out = red.shape[2]
+    order = 0
+    for k in range(n_terms):
+        d = 0
+        for m in range(n_in):
+            d += exps[k, m]
+        order = max(order, d)
+    val = np.zeros((n, n_out))
+    jac = np.zeros((n, n_out, n_in))
+    for r in prange(n):
+        g = group[r]
+        pw = np.empty((n_in, order + 1))
+        for m in range(n_in):
+            pw[m, 0] = 1.0
+            for e in range(1, order + 1):
+                pw[m, e] = pw[m, e - 1] * q[r, m]
+        for k in range(n_terms):
+            mono = 1.0
+            for m in range(n_in):
+                mono *= pw[m, exps[k, m]]
+            for o in range(n_out):
+                val[r, o] += mono * red[g, k, o]
+            for c in range(n_in):
+                e = exps[k, c]
+                if e == 0:
+                    continue
+                dm = e * pw[c, e - 1] * inv_scale[c]
+                for m in range(n_in):
+                    if m != c:
+                        dm *= pw[m, exps[k, m]]
+                for o in range(n_out):
+                    jac[r, o, c] += dm * red[g, k, o]
+    return val, jac
+
+
+@njit(cache=True, parallel=True)
 def _design(q, exps):  # pragma: no cover - numba
     """Monomials (N, n_terms) of normalised inputs q (N, n_in)."""
     n, n_in = q.shape
@@ -160,6 +202,54 @@ class Polynomial:
         k = self.n_in if jacobian is True else int(jacobian)
         return _eval_jac(q, self.exps, np.ascontiguousarray(self.coef, dtype=float),
                          1.0 / self.in_scale, k)
+
+    def evaluate_fixed_tail(self, head: np.ndarray, tail: np.ndarray
+                            ) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`evaluate` for inputs ``[head, tail]`` whose trailing inputs ``tail``
+        (N, n_tail) take few distinct values (the aperture point of a view): the polynomial
+        is reduced once per distinct tail to one in the head inputs, then evaluated with
+        the head-input derivatives (N, n_out, n_head). Same result as :meth:`evaluate`
+        with ``jacobian=n_head``, several times faster for 5-input DLFC polynomials."""
+        head = np.atleast_2d(np.asarray(head, dtype=float))
+        tail = np.atleast_2d(np.asarray(tail, dtype=float))
+        nh = head.shape[1]
+        if tail.shape[1] == 2:  # hash-based grouping (np.unique(axis=0) sorts: 30x slower)
+            import pandas as pd
+
+            inv, keys = pd.factorize(tail[:, 0] + 1j * tail[:, 1])
+            uniq = np.column_stack([keys.real, keys.imag])
+        else:
+            uniq, inv = np.unique(tail, axis=0, return_inverse=True)
+        red, red_exps = self._reduced(np.ascontiguousarray(uniq), nh)
+        qh = np.ascontiguousarray((head - self.in_centre[:nh]) / self.in_scale[:nh])
+        return _eval_jac_grouped(qh, np.ascontiguousarray(inv.ravel(), dtype=np.int64),
+                                 np.ascontiguousarray(red), red_exps,
+                                 1.0 / self.in_scale[:nh])
+
+    def _reduced(self, tails: np.ndarray, nh: int) -> tuple[np.ndarray, np.ndarray]:
+        """Coefficients (U, n_red, n_out) of the polynomial in the first ``nh`` inputs for
+        each fixed tail (U, n_in - nh), and their exponent table; the last few are kept
+        (triangulation evaluates the same views dozens of times)."""
+        key = (nh, tails.tobytes())
+        cache = self.__dict__.setdefault("_reduced_cache", {})
+        if key in cache:
+            return cache[key]
+        qt = (tails - self.in_centre[nh:]) / self.in_scale[nh:]  # (U, n_tail)
+        e_head, e_tail = self.exps[:, :nh], self.exps[:, nh:]
+        red_exps = exponents(nh, self.order)
+        lookup = {tuple(e): j for j, e in enumerate(red_exps.tolist())}
+        jk = np.array([lookup[tuple(e)] for e in e_head.tolist()], dtype=np.int64)
+        w = np.ones((len(tails), self.n_terms))
+        for m in range(qt.shape[1]):
+            w *= qt[:, m:m + 1] ** e_tail[None, :, m]
+        onehot = np.zeros((self.n_terms, len(red_exps)))
+        onehot[np.arange(self.n_terms), jk] = 1.0
+        red = np.ascontiguousarray(np.einsum("uko,kt->uto", w[:, :, None] * self.coef[None],
+                                             onehot, optimize=True))
+        if len(cache) >= 8:
+            cache.clear()
+        cache[key] = (red, red_exps)
+        return red, red_exps
 
     def jacobian(self, x: np.ndarray, wrt: list[int] | None = None) -> np.ndarray:
         """Analytic derivatives d out / d in, shape (N, n_out, len(wrt)), physical units."""
