@@ -343,8 +343,9 @@ def locate_views(views: Views, model: LightFieldModel, *,
     info["n_unassigned"] = int((img_table.particle < 0).sum()) if len(img_table) else 0
     if info["n_images"] and info["n_unassigned"] > 0.1 * info["n_images"]:
         msg = (f"{info['n_unassigned']} of {info['n_images']} particle images were assigned "
-               f"to no particle ({info['n_particles']} particles found): the field may be "
-               f"too dense, or the images too irregular, to cluster reliably")
+               f"to no particle ({info['n_particles']} particles found): particles may lie "
+               f"outside the depth limits {z_lo:g} .. {z_hi:g} mm, or the field be too "
+               f"dense or the images too irregular to cluster reliably")
         info.setdefault("warnings", []).append(msg)
         warnings.warn(msg, stacklevel=2)
     return LocateResult(particles, img_table, info)
