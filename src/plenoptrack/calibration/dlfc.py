@@ -20,7 +20,7 @@ from typing import Any, ClassVar
 import numpy as np
 
 from plenoptrack.calibration.model import LightFieldModel
-from plenoptrack.calibration.polynomial import Polynomial
+from plenoptrack.calibration.polynomial import Polynomial, check_planes
 from plenoptrack.errors import PlenoptrackError
 
 
@@ -59,15 +59,7 @@ class DLFC(LightFieldModel):
             system.
         """
         xyz = np.asarray(xyz, dtype=float)
-        if not 1 <= order <= 4:
-            raise PlenoptrackError(f"DLFC order must be 1-4, got {order}")
-        n_planes = len(np.unique(np.round(xyz[:, 2], 6)))
-        if n_planes <= order + 1:
-            raise PlenoptrackError(
-                f"an order-{order} DLFC needs more than {order + 1} target depths "
-                f"(got {n_planes}); with exactly order + 1 the least-squares fit is not "
-                f"over-determined in Z (seed Appendix B)"
-            )
+        check_planes(xyz[:, 2], order, "DLFC")
         x = np.column_stack([xyz, np.asarray(uv, dtype=float)])
         poly = Polynomial.fit(x, np.asarray(st, dtype=float), order, what="DLFC")
         return cls(poly, np.column_stack([xyz.min(axis=0), xyz.max(axis=0)]))

@@ -20,45 +20,20 @@ from numba import njit, prange
 from plenoptrack.errors import PlenoptrackError
 
 
-@njit(cache=True, parallel=True)
-def _eval_jac(q, exps, coef, inv_scale, n_jac):  # pragma: no cover - numba
-    """Values (N, n_out) and d out / d in[:n_jac] (N, n_out, n_jac) of a polynomial at
-    normalised inputs ``q`` (N, n_in); ``inv_scale`` converts the derivatives back to
-    physical input units."""
-    n, n_in = q.shape
-    n_terms, n_out = coef.shape
-    order = 0
-    for k in range(n_terms):
-        d = 0
-        for m in range(n_in):
-            d += exps[k, m]
-        order = max(order, d)
-    val = np.zeros((n, n_out))
-    jac = np.zeros((n, n_out, n_jac))
-    for r in prange(n):
-        pw = np.empty((n_in, order + 1))
-        for m in range(n_in):
-            pw[m, 0] = 1.0
-            for e in range(1, order + 1):
-                pw[m, e] = pw[m, e - 1] * q[r, m]
-        for k in range(n_terms):
-            mono = 1.0
-            for m in range(n_in):
-                mono *= pw[m, exps[k, m]]
-            for o in range(n_out):
-                val[r, o] += mono * coef[k, o]
-            if n_jac > 0:
-                for c in range(n_jac):
-                    e = exps[k, c]
-                    if e == 0:
-                        continue
-                    dm = e * pw[c, e - 1] * inv_scale[c]
-                    for m in range(n_in):
-                        if m != c:
-                            dm *= pw[m, exps[k, m]]
-                    for o in range(n_out):
-                        jac[r, o, c] += dm * coef[k, o]
-    return val, jac
+def check_planes(z_mm: np.ndarray, order: int, what: str) -> None:
+    """Refuse a fit whose target depths cannot determine an order-``order`` polynomial in Z.
+
+    With exactly ``order + 1`` distinct depths the polynomial passes through every plane
+    and the least-squares fit is not over-determined in Z (seed Appendix B).
+    """
+    if not 1 <= order <= 4:
+        raise PlenoptrackError(f"{what} order must be 1-4, got {order}")
+    n_planes = len(np.unique(np.round(np.asarray(z_mm, dtype=float), 6)))
+    if n_planes <= order + 1:
+        raise PlenoptrackError(
+            f"an order-{order} {what} needs more than {order + 1} target depths "
+            f"(got {n_planes}); with exactly order + 1 the least-squares fit is not "
+            f"over-determined in Z (seed Appendix B)")
 
 
 def exponents(n_in: int, order: int) -> np.ndarray:
@@ -79,10 +54,12 @@ def exponents(n_in: int, order: int) -> np.ndarray:
 
 
 @njit(cache=True, parallel=True)
-def _eval_jac_grouped(q, group, red, exps, inv_scale):  # pragma: no cover - numba
-    """Values (N, n_out) and d out / d q (N, n_out, n_in) of per-group polynomials: row r
-    uses the coefficients ``red[group[r]]`` (n_terms, n_out) on the monomials ``exps``
-    (n_terms, n_in) of its normalised inputs ``q[r]``."""
+def _eval_jac(q, group, red, exps, inv_scale, n_jac):  # pragma: no cover - numba
+    """Values (N, n_out) and derivatives d out / d in[:n_jac] (N, n_out, n_jac) of
+    polynomials on normalised inputs ``q`` (N, n_in): row r uses the coefficients
+    ``red[group[r]]`` (n_terms, n_out) on the monomials ``exps`` (n_terms, n_in);
+    ``inv_scale`` converts the derivatives back to physical input units. One polynomial
+    for all rows: ``group = 0``, ``red = coef[None]``."""
     n, n_in = q.shape
     n_terms = exps.shape[0]
     n_out = red.shape[2]
@@ -93,7 +70,7 @@ def _eval_jac_grouped(q, group, red, exps, inv_scale):  # pragma: no cover - num
             d += exps[k, m]
         order = max(order, d)
     val = np.zeros((n, n_out))
-    jac = np.zeros((n, n_out, n_in))
+    jac = np.zeros((n, n_out, n_jac))
     for r in prange(n):
         g = group[r]
         pw = np.empty((n_in, order + 1))
@@ -107,7 +84,7 @@ def _eval_jac_grouped(q, group, red, exps, inv_scale):  # pragma: no cover - num
                 mono *= pw[m, exps[k, m]]
             for o in range(n_out):
                 val[r, o] += mono * red[g, k, o]
-            for c in range(n_in):
+            for c in range(n_jac):
                 e = exps[k, c]
                 if e == 0:
                     continue
@@ -200,7 +177,8 @@ class Polynomial:
         an int k for the first k inputs."""
         q = np.ascontiguousarray(self.normalise(np.atleast_2d(x)))
         k = self.n_in if jacobian is True else int(jacobian)
-        return _eval_jac(q, self.exps, np.ascontiguousarray(self.coef, dtype=float),
+        return _eval_jac(q, np.zeros(len(q), dtype=np.int64),
+                         np.ascontiguousarray(self.coef[None], dtype=float), self.exps,
                          1.0 / self.in_scale, k)
 
     def evaluate_fixed_tail(self, head: np.ndarray, tail: np.ndarray
@@ -222,9 +200,8 @@ class Polynomial:
             uniq, inv = np.unique(tail, axis=0, return_inverse=True)
         red, red_exps = self._reduced(np.ascontiguousarray(uniq), nh)
         qh = np.ascontiguousarray((head - self.in_centre[:nh]) / self.in_scale[:nh])
-        return _eval_jac_grouped(qh, np.ascontiguousarray(inv.ravel(), dtype=np.int64),
-                                 np.ascontiguousarray(red), red_exps,
-                                 1.0 / self.in_scale[:nh])
+        return _eval_jac(qh, np.ascontiguousarray(inv.ravel(), dtype=np.int64),
+                         np.ascontiguousarray(red), red_exps, 1.0 / self.in_scale[:nh], nh)
 
     def _reduced(self, tails: np.ndarray, nh: int) -> tuple[np.ndarray, np.ndarray]:
         """Coefficients (U, n_red, n_out) of the polynomial in the first ``nh`` inputs for

@@ -29,7 +29,7 @@ import pandas as pd
 from scipy import ndimage
 
 from plenoptrack.calibration.model import LightFieldModel
-from plenoptrack.calibration.polynomial import Polynomial
+from plenoptrack.calibration.polynomial import Polynomial, check_planes
 from plenoptrack.camera import ThinLens
 from plenoptrack.errors import PlenoptrackError
 from plenoptrack.lightfield.refocus import focal_stack
@@ -442,15 +442,7 @@ class VDW(LightFieldModel):
                                    "must both be (N, 3)")
         if not (np.isfinite(thin).all() and np.isfinite(tgt).all()):
             raise PlenoptrackError("VDW fit: the dot coordinates hold NaN or infinite values")
-        if not 1 <= order <= 4:
-            raise PlenoptrackError(f"VDW order must be 1-4, got {order}")
-        n_planes = len(np.unique(np.round(tgt[:, 2], 6)))
-        if n_planes <= order + 1:
-            raise PlenoptrackError(
-                f"an order-{order} VDW needs more than {order + 1} target depths "
-                f"(got {n_planes}); with exactly order + 1 the least-squares fit is not "
-                f"over-determined in Z (seed Appendix B)"
-            )
+        check_planes(tgt[:, 2], order, "VDW")
         lens = ThinLens(float(focal_length_mm), float(magnification))
         poly = Polynomial.fit(thin, tgt, order, what="VDW")
         return cls(lens, poly, np.column_stack([tgt.min(axis=0), tgt.max(axis=0)]))

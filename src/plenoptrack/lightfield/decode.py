@@ -124,6 +124,14 @@ class ViewGeometry:
             return self.camera
         return self.grid.require_camera()
 
+    def view_index(self, du_px: float, dv_px: float) -> int:
+        """Index of the view at offset ``(du_px, dv_px)`` (exact match within 1e-6 px)."""
+        d = np.abs(self.offsets_px - np.array([du_px, dv_px], dtype=float)).max(axis=1)
+        hit = np.flatnonzero(d < 1e-6)
+        if not len(hit):
+            raise PlenoptrackError(f"no view at pixel offset ({du_px}, {dv_px})")
+        return int(hit[0])
+
     @property
     def uv_mm(self) -> np.ndarray:
         """``(u, v)`` of each view on the main-lens aperture plane, mm, shape (n_views, 2).
@@ -252,14 +260,6 @@ class LightField(ViewGeometry):
     def st_mm(self) -> np.ndarray:
         """``(s, t)`` of each lens on the microlens plane, mm, shape (n_lenses, 2)."""
         return _grid_with_camera(self.grid, self.camera).lens_positions_mm()
-
-    def view_index(self, du_px: float, dv_px: float) -> int:
-        """Index of the view at offset ``(du_px, dv_px)`` (exact match within 1e-6 px)."""
-        d = np.abs(self.offsets_px - np.array([du_px, dv_px], dtype=float)).max(axis=1)
-        hit = np.flatnonzero(d < 1e-6)
-        if not len(hit):
-            raise PlenoptrackError(f"no view at pixel offset ({du_px}, {dv_px})")
-        return int(hit[0])
 
     def lattice_images(self) -> tuple[np.ndarray, np.ndarray]:
         """Native samples arranged by lattice index, no interpolation.

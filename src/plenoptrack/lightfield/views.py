@@ -263,14 +263,6 @@ class Views(ViewGeometry):
         _, t = self.st_of_pixel(np.arange(self.shape[0]), 0.0)
         return s, t
 
-    def view_index(self, du_px: float, dv_px: float) -> int:
-        """Index of the view at offset ``(du_px, dv_px)``."""
-        d = np.abs(self.offsets_px - np.array([du_px, dv_px], dtype=float)).max(axis=1)
-        hit = np.flatnonzero(d < 1e-6)
-        if not len(hit):
-            raise PlenoptrackError(f"no view at pixel offset ({du_px}, {dv_px})")
-        return int(hit[0])
-
 
 def _cached_resampler(grid: MicrolensGrid, step_px: float | None) -> Resampler:
     """:meth:`Resampler.for_grid`, kept on the grid object (per step and lattice
