@@ -280,3 +280,42 @@ def test_cli_bad_input(files, case, capsys):
     assert rc == 2
     assert len(err) == 1 and err[0].startswith("error: "), err
     assert not out.exists()
+
+
+def test_low_magnification_rectangular_rig():
+    """Another rig: rectangular MLA rotated 1.5 deg, M = -0.35, barrel distortion, another
+    tilt, DLFC over +-15 mm; a sparse field well inside the frame is found whole in both
+    centroid modes and meets the accuracy targets (the cluster consistency tolerance has
+    a floor of half a view pixel: with only T-relative tolerances the dense alpha planes of
+    a low magnification rejected true clusters -- 8 of 15 found with binarised centroids)."""
+    cam = small_camera(width_px=800, height_px=600, layout="rectangular", rotation_deg=1.5,
+                       magnification=-0.35)
+    cam = replace(cam, main_lens=replace(cam.main_lens, distortion_k1=-0.04))
+    rig = simulated_calibration(cam, tilt_deg=(-2.0, 4.0), z_range_mm=(-15.0, 15.0),
+                                planes=9, spacing_mm=1.2, dot_diameter_mm=0.6)
+    res = cam.resolution()
+    rng = np.random.default_rng(3)
+    w = cam.sensor.width_px * cam.sensor.pixel_pitch_mm / 0.35
+    h = cam.sensor.height_px * cam.sensor.pixel_pitch_mm / 0.35
+    x, y = np.meshgrid(np.linspace(-0.3 * w, 0.3 * w, 5), np.linspace(-0.3 * h, 0.3 * h, 3))
+    n = x.size
+    truth = pd.DataFrame({"x_mm": x.ravel() + rng.uniform(-0.2, 0.2, n),
+                          "y_mm": y.ravel() + rng.uniform(-0.2, 0.2, n),
+                          "z_mm": rng.permutation(np.linspace(-10.0, 10.0, n)),
+                          "diameter_mm": rng.uniform(0.5, 1.0, n)})
+    img = rig.render(SphereField(truth), rays_per_pixel=16, seed=7).image
+    for centroid in ("weighted", "binary"):
+        r = locate(img, rig.grid, rig.calibration, background=rig.white,
+                   params=LocateParams(centroid=centroid))
+        s = score_particles(r.particles, truth)
+        m = s.summary
+        assert s.yield_ >= 0.98 and s.ghosts <= 0.02, (centroid, m)
+        if centroid == "binary":
+            # the seed's binarised centroids are quantised by the coarse view pixels of a
+            # rectangular MLA (one pixel per microlens): depth errors up to ~1 mm, robust
+            # scatter 0.42 mm = 0.08 dz (measured) -- only finding them is asserted; the
+            # weighted centroids (default) meet the accuracy targets on the same frame
+            continue
+        assert abs(m["mean_dz_mm"]) <= 0.02 * res.dz_mm, (centroid, m)
+        assert m["sigma_z_mm"] <= 0.05 * res.dz_mm, (centroid, m)
+        assert max(m["sigma_x_mm"], m["sigma_y_mm"]) <= 0.1 * res.dx_mm, (centroid, m)

@@ -306,6 +306,7 @@ def cluster_particle_images(
     patience: int = 3,
     trim_fraction: float = 0.2,
     fit_tol: float | None = 0.1,
+    fit_floor_mm: float = 0.0,
     k_factor: float = 2.0,
     warn_fraction: float = 0.1,
 ) -> ClusterResult:
@@ -358,6 +359,11 @@ def cluster_particle_images(
         residuals above ``max(5 x 1.4826 x median, 4 fit_tol T)`` are released. Two
         particles whose images meet within ``T`` at a plane (common in 1.7 MP frames with
         40 particles) otherwise give one mixed cluster. None: no test (the seed).
+    fit_floor_mm : float
+        Least consistency tolerance, mm on the microlens plane: the centroid noise does
+        not shrink with ``T``, so where the planes are dense in alpha (low magnification)
+        ``fit_tol * T`` alone falls below it and rejects true clusters. The locator passes
+        half a view pixel.
     warn_fraction : float
         Warn when more than this fraction of the images is left unassigned.
 
@@ -459,7 +465,8 @@ def cluster_particle_images(
                     gi = free[loc]
                     members = [_consistent_core(mm, order[starts[j]:starts[j + 1]], u[gi],
                                                 v[gi], s[gi], t[gi], view[gi],
-                                                thr[p] * fit_tol, min_views)
+                                                max(thr[p] * fit_tol, fit_floor_mm),
+                                                min_views)
                                for mm, j in zip(members, good, strict=True)]
                     keep_g = [len(mm) > 0 for mm in members]
                     members = [mm for mm, kg in zip(members, keep_g, strict=True) if kg]

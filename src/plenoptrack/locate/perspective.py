@@ -296,7 +296,8 @@ def locate_views(views: Views, model: LightFieldModel, *,
                                          aperture_mm=aperture, min_views=params.min_views,
                                          restrict_shape=params.restrict_shape,
                                          seed=params.seed + _round,
-                                         fit_tol=0.1 if params.centroid == "weighted" else 0.2)
+                                         fit_tol=0.1 if params.centroid == "weighted" else 0.2,
+                                         fit_floor_mm=0.5 * views.step_mm)
         info.setdefault("cluster_warnings", []).extend(str(w.message) for w in caught)
         t_cluster += time.perf_counter() - tc
         cluster_info.append({"k_initial": cr.k_initial, "k_final": cr.k_final,
