@@ -67,7 +67,7 @@ class ThinLensSampler:
 
 
 @njit(cache=True)
-def _bilinear_acc(img, m, x, y, a):  # pragma: no cover - numba
+def bilinear_acc(img, m, x, y, a):  # pragma: no cover - numba
     """Weighted bilinear read of view m at (x=col, y=row): (sum w*val, sum w) of valid."""
     _, h, w = img.shape
     if not (x >= 0.0 and x <= w - 1.0 and y >= 0.0 and y <= h - 1.0):
@@ -157,7 +157,7 @@ def _accumulate_map(images, m, cols, rows, a, num, den):  # pragma: no cover - n
     n_r, n_c = cols.shape
     for r in prange(n_r):
         for c in range(n_c):
-            nn, dd = _bilinear_acc(images, m, cols[r, c], rows[r, c], a)
+            nn, dd = bilinear_acc(images, m, cols[r, c], rows[r, c], a)
             num[r, c] += nn
             den[r, c] += dd
 

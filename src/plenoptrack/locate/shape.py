@@ -50,6 +50,7 @@ from scipy.spatial import cKDTree
 
 from plenoptrack.calibration.model import LightFieldModel
 from plenoptrack.errors import PlenoptrackError
+from plenoptrack.lightfield.refocus import bilinear_acc
 from plenoptrack.lightfield.views import Views
 
 __all__ = [
@@ -93,7 +94,6 @@ def _patch_kernel(images, view_idx, n_used, node_col, node_row, half, start,
     (node a*3+b at patch offsets (row a-1, col b-1) * half); half (P,) half-width in px;
     start (P,) offset of each particle's (2 half + 1)**2 block in the flat ``out``.
     """
-    _, n_r, n_c = images.shape
     n_p = view_idx.shape[0]
     for p in prange(n_p):
         k = half[p]
@@ -123,34 +123,7 @@ def _patch_kernel(images, view_idx, n_used, node_col, node_row, half, start,
                             w = wa * wb
                             x += w * node_col[p, q, a * 3 + b]
                             y += w * node_row[p, q, a * 3 + b]
-                    if not (x >= 0.0 and x <= n_c - 1.0 and y >= 0.0 and y <= n_r - 1.0):
-                        continue
-                    x0 = min(int(x), n_c - 2)
-                    y0 = min(int(y), n_r - 2)
-                    fx = x - x0
-                    fy = y - y0
-                    nn = 0.0
-                    dd = 0.0
-                    v = images[m, y0, x0]
-                    if v == v:
-                        ww = (1.0 - fx) * (1.0 - fy)
-                        nn += ww * v
-                        dd += ww
-                    v = images[m, y0, x0 + 1]
-                    if v == v:
-                        ww = fx * (1.0 - fy)
-                        nn += ww * v
-                        dd += ww
-                    v = images[m, y0 + 1, x0]
-                    if v == v:
-                        ww = (1.0 - fx) * fy
-                        nn += ww * v
-                        dd += ww
-                    v = images[m, y0 + 1, x0 + 1]
-                    if v == v:
-                        ww = fx * fy
-                        nn += ww * v
-                        dd += ww
+                    nn, dd = bilinear_acc(images, m, x, y, 1.0)
                     if dd > 0.5:  # most of the bilinear footprint is valid
                         num += nn / dd
                         den += 1.0
