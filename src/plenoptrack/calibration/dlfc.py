@@ -20,12 +20,12 @@ from typing import Any, ClassVar
 import numpy as np
 
 from plenoptrack.calibration.model import LightFieldModel
-from plenoptrack.calibration.polynomial import Polynomial, check_planes
+from plenoptrack.calibration.polynomial import Polynomial, PolynomialModel, check_planes
 from plenoptrack.errors import PlenoptrackError
 
 
 @dataclass
-class DLFC(LightFieldModel):
+class DLFC(PolynomialModel, LightFieldModel):
     """``(s, t) = P(X, Y, Z, u, v)`` (seed Eq. 7), a :class:`Polynomial` with 5 inputs.
 
     Attributes
@@ -63,14 +63,6 @@ class DLFC(LightFieldModel):
         x = np.column_stack([xyz, np.asarray(uv, dtype=float)])
         poly = Polynomial.fit(x, np.asarray(st, dtype=float), order, what="DLFC")
         return cls(poly, np.column_stack([xyz.min(axis=0), xyz.max(axis=0)]))
-
-    @property
-    def order(self) -> int:
-        return self.poly.order
-
-    @property
-    def condition_number(self) -> float:
-        return self.poly.condition_number
 
     def project(self, xyz: np.ndarray, uv: np.ndarray) -> np.ndarray:
         """Object points (N, 3) seen through aperture points (N, 2) -> (s, t) (N, 2), mm."""

@@ -53,6 +53,26 @@ def exponents(n_in: int, order: int) -> np.ndarray:
     return np.array(rows)
 
 
+@njit(cache=True)
+def _max_degree(exps):  # pragma: no cover - numba
+    """Highest total degree in an exponent table (n_terms, n_in)."""
+    order = 0
+    for k in range(exps.shape[0]):
+        order = max(order, exps[k].sum())
+    return order
+
+
+@njit(cache=True)
+def _row_powers(q_row, order):  # pragma: no cover - numba
+    """``pw[m, e] = q_row[m] ** e`` for e = 0 .. order, shape (n_in, order + 1)."""
+    pw = np.empty((len(q_row), order + 1))
+    for m in range(len(q_row)):
+        pw[m, 0] = 1.0
+        for e in range(1, order + 1):
+            pw[m, e] = pw[m, e - 1] * q_row[m]
+    return pw
+
+
 @njit(cache=True, parallel=True)
 def _eval_jac(q, group, red, exps, inv_scale, n_jac):  # pragma: no cover - numba
     """Values (N, n_out) and derivatives d out / d in[:n_jac] (N, n_out, n_jac) of
@@ -63,21 +83,12 @@ def _eval_jac(q, group, red, exps, inv_scale, n_jac):  # pragma: no cover - numb
     n, n_in = q.shape
     n_terms = exps.shape[0]
     n_out = red.shape[2]
-    order = 0
-    for k in range(n_terms):
-        d = 0
-        for m in range(n_in):
-            d += exps[k, m]
-        order = max(order, d)
+    order = _max_degree(exps)
     val = np.zeros((n, n_out))
     jac = np.zeros((n, n_out, n_jac))
     for r in prange(n):
         g = group[r]
-        pw = np.empty((n_in, order + 1))
-        for m in range(n_in):
-            pw[m, 0] = 1.0
-            for e in range(1, order + 1):
-                pw[m, e] = pw[m, e - 1] * q[r, m]
+        pw = _row_powers(q[r], order)
         for k in range(n_terms):
             mono = 1.0
             for m in range(n_in):
@@ -102,19 +113,10 @@ def _design(q, exps):  # pragma: no cover - numba
     """Monomials (N, n_terms) of normalised inputs q (N, n_in)."""
     n, n_in = q.shape
     n_terms = exps.shape[0]
-    order = 0
-    for k in range(n_terms):
-        d = 0
-        for m in range(n_in):
-            d += exps[k, m]
-        order = max(order, d)
+    order = _max_degree(exps)
     out = np.empty((n, n_terms))
     for r in prange(n):
-        pw = np.empty((n_in, order + 1))
-        for m in range(n_in):
-            pw[m, 0] = 1.0
-            for e in range(1, order + 1):
-                pw[m, e] = pw[m, e - 1] * q[r, m]
+        pw = _row_powers(q[r], order)
         for k in range(n_terms):
             mono = 1.0
             for m in range(n_in):
@@ -307,3 +309,17 @@ class Polynomial:
         return cls(order, exps, np.asarray(d["in_centre"], float), np.asarray(d["in_scale"], float),
                    coef, float(d.get("condition_number", float("nan"))),
                    np.asarray(d.get("rms", []), float))
+
+
+class PolynomialModel:
+    """Mixin for calibrations built on one fitted :class:`Polynomial` ``self.poly``."""
+
+    poly: Polynomial
+
+    @property
+    def order(self) -> int:
+        return self.poly.order
+
+    @property
+    def condition_number(self) -> float:
+        return self.poly.condition_number

@@ -29,7 +29,7 @@ import pandas as pd
 from scipy import ndimage
 
 from plenoptrack.calibration.model import LightFieldModel
-from plenoptrack.calibration.polynomial import Polynomial, check_planes
+from plenoptrack.calibration.polynomial import Polynomial, PolynomialModel, check_planes
 from plenoptrack.camera import ThinLens
 from plenoptrack.errors import PlenoptrackError
 from plenoptrack.lightfield.refocus import focal_stack
@@ -375,7 +375,7 @@ def _evaluate(poly: Polynomial, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 @dataclass
-class VDW(LightFieldModel):
+class VDW(PolynomialModel, LightFieldModel):
     """Volumetric Dewarping: ``(X, Y, Z) = P(x, y, z)`` (seed Eq. 6) on top of seed Eq. 5.
 
     ``P`` maps thin-lens object coordinates ``(x, y, z)`` (mm, image-aligned camera frame,
@@ -446,14 +446,6 @@ class VDW(LightFieldModel):
         lens = ThinLens(float(focal_length_mm), float(magnification))
         poly = Polynomial.fit(thin, tgt, order, what="VDW")
         return cls(lens, poly, np.column_stack([tgt.min(axis=0), tgt.max(axis=0)]))
-
-    @property
-    def order(self) -> int:
-        return self.poly.order
-
-    @property
-    def condition_number(self) -> float:
-        return self.poly.condition_number
 
     # ------------------------------------------------------------------ mapping
     def to_object(self, thin_xyz: np.ndarray) -> np.ndarray:

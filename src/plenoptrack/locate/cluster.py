@@ -557,6 +557,14 @@ def _consistent_core(mem, full, u, v, s, t, view, tol, min_views):
     return core
 
 
+def _find_root(parent: list[int], i: int) -> int:
+    """Root of ``i`` in a union-find forest ``parent`` (with path halving)."""
+    while parent[i] != i:
+        parent[i] = parent[parent[i]]
+        i = parent[i]
+    return i
+
+
 def _merge_split(members, cx, cy, xs, ys, T):
     """Group accepted clusters of one k-means run whose centres are within ``T`` and whose
     union is still smaller than ``T`` (one particle split in two by k-means). Returns
@@ -569,24 +577,18 @@ def _merge_split(members, cx, cy, xs, ys, T):
     pairs = cKDTree(np.column_stack([cx, cy])).query_pairs(T, output_type="ndarray")
     parent = list(range(n))
 
-    def find(i):
-        while parent[i] != i:
-            parent[i] = parent[parent[i]]
-            i = parent[i]
-        return i
-
     for i, j in pairs:
-        ri, rj = find(int(i)), find(int(j))
+        ri, rj = _find_root(parent, int(i)), _find_root(parent, int(j))
         if ri == rj:
             continue
-        mem = np.concatenate([members[q] for q in range(n) if find(q) in (ri, rj)])
+        mem = np.concatenate([members[q] for q in range(n) if _find_root(parent, q) in (ri, rj)])
         px, py = xs[mem], ys[mem]
         d2 = (px[:, None] - px[None]) ** 2 + (py[:, None] - py[None]) ** 2
         if math.sqrt(float(d2.max())) < T:
             parent[max(ri, rj)] = min(ri, rj)
     groups: dict[int, list[int]] = {}
     for q in range(n):
-        groups.setdefault(find(q), []).append(q)
+        groups.setdefault(_find_root(parent, q), []).append(q)
     return list(groups.values())
 
 
@@ -617,15 +619,9 @@ def _merge_fragments(lab, plane_arr, view, n_views, u, v, s, t, alphas, thr, ape
     vsets = [set(view[m].tolist()) for m in members]
     parent = list(range(n_cl))
 
-    def find(i):
-        while parent[i] != i:
-            parent[i] = parent[parent[i]]
-            i = parent[i]
-        return i
-
     merged = 0
     for i, j in pairs:
-        ri, rj = find(int(i)), find(int(j))
+        ri, rj = _find_root(parent, int(i)), _find_root(parent, int(j))
         if ri == rj:
             continue
         a_set, b_set = vsets[ri], vsets[rj]
@@ -646,7 +642,7 @@ def _merge_fragments(lab, plane_arr, view, n_views, u, v, s, t, alphas, thr, ape
         members[keep] = mem
         vsets[keep] = a_set | b_set
         merged += 1
-    root = np.array([find(c) for c in range(n_cl)])
+    root = np.array([_find_root(parent, c) for c in range(n_cl)])
     lab[sel] = root[lab[sel]]
     return merged
 
