@@ -27,8 +27,6 @@ from plenoptrack.locate.cluster import (
 from plenoptrack.segment import find_particle_images
 from plenoptrack.simulate import (
     SphereField,
-    White,
-    ideal_grid,
     random_spheres,
     render,
     small_camera,
@@ -41,11 +39,8 @@ ALPHAS = TL.alpha_from_z(np.linspace(-20, 20, 10))
 
 
 @pytest.fixture(scope="module")
-def rig():
-    cam = small_camera(width_px=800, height_px=600)
-    g = ideal_grid(cam)
-    white = render(cam, White(), noise=False, rays_per_pixel=16).image
-    return cam, g, white
+def rig(ideal_rig_800x600):
+    return ideal_rig_800x600
 
 
 def simulate(rig, table, seed):

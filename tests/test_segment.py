@@ -22,7 +22,7 @@ from plenoptrack.camera import ThinLens
 from plenoptrack.errors import PlenoptrackError
 from plenoptrack.lightfield import Views, decode, perspective_views
 from plenoptrack.segment import COLUMNS, find_particle_images, label_views, region_moments
-from plenoptrack.simulate import SphereField, White, ideal_grid, render, small_camera
+from plenoptrack.simulate import SphereField, render
 from plenoptrack.simulate.geometry import Rig
 
 
@@ -50,11 +50,8 @@ def truth_pixels(views, camera, spheres, m, uv):
 
 
 @pytest.fixture(scope="module")
-def rig():
-    cam = small_camera(width_px=800, height_px=600)
-    g = ideal_grid(cam)
-    white = render(cam, White(), noise=False, rays_per_pixel=16).image
-    return cam, g, white
+def rig(ideal_rig_800x600):
+    return ideal_rig_800x600
 
 
 def scene_views(rig, table, *, backlit=True, seed=1):
