@@ -18,7 +18,7 @@ from plenoptrack.calibration.fit import CalibrationFile
 from plenoptrack.cli.common import check_output, load_grid_camera
 from plenoptrack.errors import PlenoptrackError
 from plenoptrack.io import read_image, write_table
-from plenoptrack.locate.perspective import LocateParams, locate
+from plenoptrack.locate.perspective import LocateParams, frame_views, locate_views
 
 
 def locate_cmd(
@@ -92,18 +92,17 @@ def locate_cmd(
         bg = read_image(background)
         grid.check_image(bg, background)
     try:
-        res = locate(img, grid, cal, camera=cam, background=bg, params=params, raw_path=raw)
+        views = frame_views(img, grid, samples1d=samples1d, camera=cam, background=bg,
+                            raw_path=raw)
+        res = locate_views(views, cal.model, params=params)
     except PlenoptrackError as exc:
         raise PlenoptrackError(exc.reason, exc.path or raw) from None
     write_table(out, res.particles)
     if images_out is not None:
         write_table(images_out, res.images)
     if plot is not None:
-        from plenoptrack.lightfield import decode, perspective_views
         from plenoptrack.plots import plot_particles
 
-        views = perspective_views(decode(img, grid, samples1d=samples1d, white=bg,
-                                         camera=cam))
         plot_particles(plot, views, res.particles, model=cal.model)
     i = res.info
     typer.echo(f"{i['n_particles']} particles from {i['n_images']} particle images "

@@ -49,7 +49,8 @@ from plenoptrack.locate.shape import SHAPE_COLUMNS, measure_shapes
 from plenoptrack.mla.grid import MicrolensGrid
 from plenoptrack.segment import find_particle_images
 
-__all__ = ["PARTICLE_COLUMNS", "LocateParams", "LocateResult", "locate", "locate_views"]
+__all__ = ["PARTICLE_COLUMNS", "LocateParams", "LocateResult", "frame_views", "locate",
+           "locate_views"]
 
 #: columns of the particles table, in order
 PARTICLE_COLUMNS = [
@@ -209,13 +210,23 @@ def locate(
     params.validate()
     if isinstance(calibration, CalibrationFile):
         calibration.check_grid(grid)
+    views = frame_views(raw, grid, samples1d=params.samples1d, camera=camera,
+                        background=background, raw_path=raw_path)
+    return locate_views(views, _model_of(calibration), params=params)
+
+
+def frame_views(raw: np.ndarray, grid: MicrolensGrid, *, samples1d: int = 11,
+                camera: Camera | None = None, background: np.ndarray | None = None,
+                raw_path=None) -> Views:
+    """The perspective views a frame is located in (step 1 of :func:`locate`): checked
+    against the grid, decoded with ``samples1d``, divided by the background's views."""
     grid.check_image(raw, raw_path)
     if background is not None:
         grid.check_image(background, "background image")
     cam = camera if camera is not None else grid.camera
-    lf = decode(raw, grid, samples1d=params.samples1d, white=background, camera=cam,
+    lf = decode(raw, grid, samples1d=samples1d, white=background, camera=cam,
                 raw_path=raw_path)
-    return locate_views(perspective_views(lf), _model_of(calibration), params=params)
+    return perspective_views(lf)
 
 
 def _depth_limits(model: LightFieldModel, z_lim) -> tuple[float, float]:
