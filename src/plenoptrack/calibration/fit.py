@@ -185,26 +185,11 @@ def _stack_dots(stacks, obs, cam) -> pd.DataFrame:
 
 
 def _thin_depth(tl: ThinLensModel, o: pd.DataFrame) -> float:
-    """Median thin-lens depth of a few dots near the card centre, mm."""
-    keys = o.groupby(["i", "j"]).size().sort_values(ascending=False).index[:9]
-    uv, st = _stack_observations(o, keys)
-    b = tl.triangulate_many(uv, st, reject=False)
+    """Median thin-lens depth of the 9 dots seen in the most views, mm."""
+    _, _, uv, st = dot_table(o)
+    best = np.argsort(-np.isfinite(st[..., 0]).sum(axis=1), kind="stable")[:9]
+    b = tl.triangulate_many(uv[best], st[best], reject=False)
     return float(np.median(b.xyz[:, 2]))
-
-
-def _stack_observations(o: pd.DataFrame, keys) -> tuple[np.ndarray, np.ndarray]:
-    """(P, V, 2) uv and st arrays (NaN padded) of the dots ``keys`` = [(i, j), ...]."""
-    views = np.sort(o.view.unique())
-    col = {v: n for n, v in enumerate(views)}
-    uv = np.full((len(keys), len(views), 2), np.nan)
-    st = np.full_like(uv, np.nan)
-    index = {key: n for n, key in enumerate(keys)}
-    sel = o[[(a, b) in index for a, b in zip(o.i, o.j, strict=True)]]
-    p = np.array([index[(a, b)] for a, b in zip(sel.i, sel.j, strict=True)], dtype=np.int64)
-    v = np.array([col[x] for x in sel.view], dtype=np.int64)
-    uv[p, v] = sel[["u_mm", "v_mm"]].to_numpy()
-    st[p, v] = sel[["s_mm", "t_mm"]].to_numpy()
-    return uv, st
 
 
 def reconcile_planes(obs: pd.DataFrame, spacing_mm: float) -> pd.DataFrame:
@@ -730,7 +715,6 @@ def calibrate(
     obs = measure_targets(targets, grid, spacing_mm=spacing_mm, camera=cam,
                           samples1d=samples1d, white=white, origin_px=origin_px,
                           centroid=centroid, vdw=(method == "vdw"), progress=progress)
-    obs.attrs["spacing_mm"] = spacing_mm
     scores = {}
     if auto and method == "dlfc":
         order, scores = select_order(obs, method, camera=cam)
