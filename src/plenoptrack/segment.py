@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from dataclasses import dataclass, field
 from typing import Literal
 
 import numpy as np
@@ -61,15 +62,16 @@ from plenoptrack.errors import PlenoptrackError
 
 Centroid = Literal["weighted", "binary"]
 
-__all__ = ["COLUMNS", "find_particle_images", "flatten_views", "label_views", "region_moments"]
+__all__ = ["COLUMNS", "Segmentation", "find_particle_images", "flatten_views", "label_views",
+           "region_moments", "segment_views"]
 
 #: Columns of the table returned by :func:`find_particle_images`, in order.
 COLUMNS = [
     "view", "u_mm", "v_mm", "row", "col", "s_mm", "t_mm", "area_px", "area_mm2", "radius_mm",
     "eccentricity", "orientation_deg", "bbox_r0", "bbox_c0", "bbox_r1", "bbox_c1",
-    "row_binary", "col_binary", "contrast",
+    "row_binary", "col_binary", "contrast", "region",
 ]
-_INT_COLS = {"view", "area_px", "bbox_r0", "bbox_c0", "bbox_r1", "bbox_c1"}
+_INT_COLS = {"view", "area_px", "bbox_r0", "bbox_c0", "bbox_r1", "bbox_c1", "region"}
 _NBINS = 256
 
 
@@ -78,6 +80,45 @@ def _empty(attrs: dict) -> pd.DataFrame:
                        for c in COLUMNS})
     df.attrs.update(attrs)
     return df
+
+
+@dataclass
+class Segmentation:
+    """What :func:`segment_views` found: the particle-image table and the label stack
+    it was measured from (for later re-measurement of merged images).
+
+    Attributes
+    ----------
+    images : DataFrame
+        Accepted particle images, :data:`COLUMNS` (see :func:`find_particle_images`);
+        ``region`` is the image's label in ``labels``.
+    labels : ndarray of int32, shape (n_views, rows, cols) or None
+        Region labels ``1..n`` (0 = background) of the thresholded signal, after any
+        splitting of merged regions; None when nothing was thresholded.
+    signal : ndarray of float32, shape (n_views, rows, cols) or None
+        The flattened view signal, particles positive (NaN outside the microlens array).
+    props : dict of ndarray
+        :func:`region_moments` of every label (index ``k`` is label ``k + 1``), accepted
+        or not.
+    level, noise : ndarray, shape (n_views,)
+        Background level (median) and robust noise (1.4826 MAD) of ``signal`` per view.
+    thresholds : ndarray, shape (n_views,)
+        Threshold used per view (NaN: none).
+    dark : bool
+        Whether the particles are dark on a bright background.
+    mm_per_px : float
+        Object-space size of a view pixel, mm.
+    """
+
+    images: pd.DataFrame
+    labels: np.ndarray | None = None
+    signal: np.ndarray | None = None
+    props: dict = field(default_factory=dict)
+    level: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    noise: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    thresholds: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    dark: bool = True
+    mm_per_px: float = float("nan")
 
 
 # ----------------------------------------------------------------------------- kernels
@@ -677,7 +718,13 @@ def _split_merged(lab: np.ndarray, n: int, props: dict, sig: np.ndarray,
 # ----------------------------------------------------------------------------- API
 
 
-def find_particle_images(
+def find_particle_images(views, **kwargs) -> pd.DataFrame:
+    """Particle images in every perspective view (seed Table 12): the ``images`` table of
+    :func:`segment_views` (same parameters, documented there)."""
+    return segment_views(views, **kwargs).images
+
+
+def segment_views(
     views,
     *,
     threshold_window_px: int = 100,
@@ -690,8 +737,9 @@ def find_particle_images(
     min_area_px: int = 4,
     min_snr: float = 10.0,
     split_merged: bool = False,
-) -> pd.DataFrame:
-    """Particle images in every perspective view (seed Table 12).
+) -> Segmentation:
+    """Particle images in every perspective view (seed Table 12), with the label stack
+    they were measured from.
 
     Parameters
     ----------
@@ -742,17 +790,18 @@ def find_particle_images(
 
     Returns
     -------
-    DataFrame
-        One row per accepted particle image, columns :data:`COLUMNS`: ``view`` (index into
-        ``views``), ``u_mm, v_mm`` (aperture point of the view), ``row, col`` (view px),
+    Segmentation
+        ``images``: one row per accepted particle image, columns :data:`COLUMNS`:
+        ``view`` (index into ``views``), ``u_mm, v_mm`` (aperture point of the view),
+        ``row, col`` (view px),
         ``s_mm, t_mm`` (microlens plane, mm), ``area_px``, ``area_mm2`` (object space),
         ``radius_mm`` (equivalent radius, object space), ``eccentricity``,
         ``orientation_deg`` (major axis from +x (columns) towards +y (rows), degrees),
         ``bbox_r0, bbox_c0, bbox_r1, bbox_c1`` (view px, end exclusive), ``row_binary,
         col_binary`` (binarised centroid), ``contrast`` (peak background-subtracted signal,
-        image units). Sorted by view, then position. An empty scene gives an empty table
-        with these columns. ``attrs``: ``dark``, ``centroid``, ``thresholds`` (per view,
-        NaN for a view without valid pixels), ``mm_per_px``.
+        image units), ``region`` (label in ``labels``). Sorted by view, then position.
+        An empty scene gives an empty table with these columns. ``attrs``: ``dark``,
+        ``centroid``, ``thresholds`` (per view, NaN for a view without valid pixels), ``mm_per_px``.
 
     Raises
     ------
@@ -800,21 +849,25 @@ def find_particle_images(
     thr_used = np.where(np.isfinite(thr), np.fmax(thr, level + min_snr * noise), np.nan)
     attrs = {"dark": bool(dark), "centroid": centroid, "thresholds": thr_used,
              "mm_per_px": mm_per_px}
+    seg = Segmentation(_empty(attrs), signal=sig, level=level, noise=noise,
+                       thresholds=thr_used, dark=bool(dark), mm_per_px=mm_per_px)
     if not np.isfinite(thr_used).any():
-        return _empty(attrs)
+        return seg
     tv = np.where(np.isfinite(thr_used), thr_used, np.inf).astype(np.float32)
     lab, n = label_views(sig, tv)
+    seg.labels = lab
     if n == 0:
-        return _empty(attrs)
+        return seg
     props = region_moments(lab, n, sig)
     if split_merged:
         lab, n, props = _split_merged(lab, n, props, sig, min_area_px)
+    seg.props = props
     radius = np.sqrt(props["area_px"] / np.pi) * mm_per_px
     cand = np.flatnonzero((props["area_px"] >= min_area_px)
                           & (radius >= r_lo) & (radius <= r_hi)
                           & (props["eccentricity"] >= e_lo) & (props["eccentricity"] <= e_hi))
     if not len(cand):
-        return _empty(attrs)
+        return seg
     grow = int(grow_px) if centroid == "weighted" else 0
     # partial images: a region (grown by ``grow`` for the weighted centroid) within one
     # pixel of the view border or of an invalid pixel
@@ -832,7 +885,7 @@ def find_particle_images(
         ok &= wsum > 0
     kept = cand[ok]
     if not len(kept):
-        return _empty(attrs)
+        return seg
     row_b = props["row_binary"][kept]
     col_b = props["col_binary"][kept]
     if centroid == "weighted":
@@ -850,9 +903,10 @@ def find_particle_images(
         "orientation_deg": props["orientation_deg"][kept],
         "bbox_r0": bb[:, 0], "bbox_c0": bb[:, 1], "bbox_r1": bb[:, 2] + 1,
         "bbox_c1": bb[:, 3] + 1, "row_binary": row_b, "col_binary": col_b,
-        "contrast": props["peak"][kept] - level[view],
+        "contrast": props["peak"][kept] - level[view], "region": kept + 1,
     }, columns=COLUMNS)
     if split_merged:  # pieces of split regions carry labels after all others
         df = df.sort_values("view", kind="stable", ignore_index=True)
     df.attrs.update(attrs)
-    return df
+    seg.images = df
+    return seg
