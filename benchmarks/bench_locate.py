@@ -44,12 +44,18 @@ from plenoptrack.simulate import (
     seed_camera,
     small_camera,
 )
-from plenoptrack.simulate.experiment import clean_views, score_particles, simulated_calibration
+from plenoptrack.simulate.experiment import (
+    clean_views,
+    score_particles,
+    simulated_calibration,
+    visible_views,
+)
 
 CACHE = Path(os.environ.get("PLENOPTRACK_BENCH_CACHE", "/tmp/plenoptrack_bench_locate"))
 TILT = (3.0, -2.0)
 MAG = -0.5  # nominal magnification of the benchmark rigs
-STAGES = ("t_segment_s", "t_cluster_s", "t_triangulate_s", "t_add_s", "t_shape_s")
+STAGES = ("t_segment_s", "t_cluster_s", "t_triangulate_s", "t_add_s", "t_deblend_s",
+          "t_shape_s")
 
 
 def field_mm(cam: Camera) -> tuple[float, float]:
@@ -110,17 +116,22 @@ def part1(seeds: list[int]) -> None:
             truth = random_spheres(n, vol, (0.5, 1.0), seed=seed)
             img = render(cam, SphereField(truth), rays_per_pixel=16, seed=100 + seed,
                          tilt_deg=TILT).image
-            if seed == seeds[0]:
-                uv = perspective_views(decode(img, grid, white=white)).uv_mm
-            # spheres with >= min_views views where their image touches no other's image
-            resolvable = clean_views(truth, cal.model, uv, magnification=MAG,
-                                     margin_mm=0.02) >= 10
+            views = perspective_views(decode(img, grid, white=white))
+            uv = views.uv_mm
+            # in the field: >= min_views views that hold the whole image (spheres at the
+            # field's edge are cut by it in most views)
+            in_field = visible_views(truth, cal.model, views, magnification=MAG) >= 10
+            # ... and of those, the ones with >= min_views views where their image
+            # touches no other sphere's image
+            resolvable = in_field & (clean_views(truth, cal.model, uv, magnification=MAG,
+                                                 margin_mm=0.02) >= 10)
             for cen in rows:
                 t = time.perf_counter()
                 r = locate(img, grid, cal, background=white, params=LocateParams(centroid=cen))
                 el = time.perf_counter() - t
                 s = score_particles(r.particles, truth)
                 s_res = score_particles(r.particles, truth[resolvable].reset_index(drop=True))
+                s_in = score_particles(r.particles, truth[in_field].reset_index(drop=True))
                 e = s.errors["dz_mm"].to_numpy()
                 mad = 1.4826 * np.median(np.abs(e - np.median(e))) if len(e) else np.nan
                 e_res = s_res.errors
@@ -130,6 +141,8 @@ def part1(seeds: list[int]) -> None:
                 rows[cen].append({**s.summary, **res_stats, "res_robust_sigma_z_mm": mad_res,
                                   "n_true": s.n_true, "n_found": s.n_found,
                                   "yield_resolvable": s_res.yield_,
+                                  "yield_in_field": s_in.yield_,
+                                  "n_in_field": int(in_field.sum()),
                                   "n_resolvable": int(resolvable.sum()),
                                   "n_matched": s.n_matched, "robust_sigma_z_mm": mad,
                                   "n_dz_outliers": int((np.abs(e) > 0.3).sum()),
@@ -143,9 +156,12 @@ def part1(seeds: list[int]) -> None:
             m = df.mean(numeric_only=True)
             per = ", ".join(f"{v:.2f}" for v in df["yield"])
             print(f"[{cen}{' (default)' if cen == 'weighted' else ' (seed)'}] "
-                  f"yield {m['yield']:.3f} (per frame {per}), ghosts {m['ghosts']:.3f}; "
-                  f"yield over the {m['n_resolvable']:.1f} of {m['n_true']:.0f} spheres with "
-                  f">= 10 clean views: {m['yield_resolvable']:.3f}")
+                  f"yield {m['yield']:.3f} (per frame {per}), ghosts {m['ghosts']:.3f}")
+            print(f"    yield over the {m['n_in_field']:.1f} of {m['n_true']:.0f} spheres in the "
+                  f"field (>= 10 views hold the whole image): {m['yield_in_field']:.3f} (per "
+                  f"frame {', '.join(f'{v:.2f}' for v in df['yield_in_field'])}); over the "
+                  f"{m['n_resolvable']:.1f} of those with >= 10 clean views (touching no "
+                  f"other image): {m['yield_resolvable']:.3f}")
             print(f"    robust sigma z (1.4826 MAD) {m['robust_sigma_z_mm']:.4f} mm = "
                   f"{m['robust_sigma_z_mm'] / dz:.4f} dz; |dz| > 0.3 mm: "
                   f"{int(df['n_dz_outliers'].sum())} of {int(df['n_matched'].sum())} matched")

@@ -23,7 +23,7 @@ from plenoptrack.io import read_table, write_tiff
 from plenoptrack.lightfield import decode, perspective_views
 from plenoptrack.locate.perspective import PARTICLE_COLUMNS, LocateParams, locate
 from plenoptrack.simulate import SphereField, White, ideal_grid, small_camera
-from plenoptrack.simulate.experiment import score_particles, simulated_calibration
+from plenoptrack.simulate.experiment import clean_views, score_particles, simulated_calibration
 
 #: columns DESIGN.md requires of the particles table
 DESIGN_COLUMNS = ["x_mm", "y_mm", "z_mm", "diameter_mm", "area_mm2", "major_mm", "minor_mm",
@@ -164,6 +164,55 @@ def test_occlusion(rig):
     # each particle is found in views where the other one is not
     assert (res.particles["n_views"] < n_views).all()
     assert (res.particles["n_views"] >= both).all()
+
+
+def _pair_partner(model, a_xyz, z_b: float, sep_mm: float, angle_deg: float,
+                  magnification: float) -> np.ndarray:
+    """The centre of a sphere at depth ``z_b`` whose image in the centre view lies
+    ``sep_mm`` (microlens plane) from that of the sphere at ``a_xyz``, towards
+    ``angle_deg``."""
+    uv0 = np.zeros((1, 2))
+    a = np.asarray(a_xyz, float)[None]
+    ang = np.radians(angle_deg)
+    target = model.project(a, uv0)[0] + sep_mm * np.array([np.cos(ang), np.sin(ang)])
+    b = np.array([[a[0, 0], a[0, 1], z_b]])
+    for _ in range(4):  # s ~ |M| x (target frame): a few fixed-point steps
+        b[0, :2] += (target - model.project(b, uv0)[0]) / abs(magnification)
+    return b[0]
+
+
+def test_merged_in_every_view(rig, resolution):
+    """Pairs of spheres whose images overlap in every view (no clean view at all, the
+    dense-field failure of per-view segmentation): the deblending of merged regions
+    (:mod:`plenoptrack.locate.deblend`) locates both spheres of each pair; without it
+    (the seed's method) they are lost. In the centre view the images of a pair are 0.6
+    of the sum of their radii apart; parallax changes that across the views."""
+    model = rig.calibration.model
+    mag = rig.camera.main_lens.magnification
+    rows = []
+    for a, z_b, d_a, d_b, ang in (((-2.0, -1.0, -4.0), 3.0, 0.8, 0.6, 20.0),
+                                  ((2.0, 1.0, -5.0), 2.0, 0.9, 0.7, 110.0),
+                                  ((0.5, -1.6, -1.0), 5.0, 0.7, 0.8, -60.0)):
+        sep = 0.6 * abs(mag) * 0.5 * (d_a + d_b)
+        b = _pair_partner(model, a, z_b, sep, ang, mag)
+        rows += [(*a, d_a), (*b, d_b)]
+    truth = pd.DataFrame(rows, columns=["x_mm", "y_mm", "z_mm", "diameter_mm"])
+    img = rig.render(SphereField(truth), rays_per_pixel=16, seed=13).image
+    views = perspective_views(decode(img, rig.grid, white=rig.white))
+    clean = clean_views(truth, model, views.uv_mm, magnification=mag)
+    assert (clean == 0).all(), clean  # the scene has no clean view of any sphere
+    res = locate(img, rig.grid, rig.calibration, background=rig.white)
+    s = score_particles(res.particles, truth)
+    assert s.n_matched == 6 and s.ghosts == 0, (res.particles, res.info)
+    assert np.abs(s.errors["dz_mm"]).max() <= 0.15 * resolution.dz_mm, s.errors
+    assert np.abs(s.errors[["dx_mm", "dy_mm"]].to_numpy()).max() <= 0.25 * resolution.dx_mm
+    assert res.images["deblended"].any() and res.images["superseded"].any()
+    seed_like = locate(img, rig.grid, rig.calibration, background=rig.white,
+                       params=LocateParams(deblend=False))
+    s0 = score_particles(seed_like.particles, truth)
+    # what it finds are mostly "virtual" particles between the two of a pair
+    accurate = (np.abs(s0.errors["dz_mm"]) <= 0.15 * resolution.dz_mm).sum()
+    assert accurate <= 2, s0.errors
 
 
 # --------------------------------------------------------------------------- empty scene

@@ -44,10 +44,11 @@ from plenoptrack.camera import Camera, ThinLens
 from plenoptrack.errors import PlenoptrackError
 from plenoptrack.lightfield import Views, decode, perspective_views
 from plenoptrack.locate.cluster import cluster_particle_images
+from plenoptrack.locate.deblend import deblend_candidates, deblend_regions, region_units
 from plenoptrack.locate.shape import DEFAULT_METHOD as SHAPE_DEFAULT
 from plenoptrack.locate.shape import SHAPE_COLUMNS, measure_shapes
 from plenoptrack.mla.grid import MicrolensGrid
-from plenoptrack.segment import find_particle_images
+from plenoptrack.segment import segment_views
 
 __all__ = ["PARTICLE_COLUMNS", "LocateParams", "LocateResult", "frame_views", "locate",
            "locate_views"]
@@ -105,6 +106,11 @@ class LocateParams:
         RMS).
     max_rounds : int
         Most passes of the cluster / triangulate / add loop.
+    deblend : bool
+        Once no more particles are found, re-measure the regions no particle explains
+        as unions of 1-3 discs (:mod:`plenoptrack.locate.deblend`) and run the loop again
+        with the pieces: particles that overlap a neighbour in every view are located
+        (False: the seed's behaviour).
     seed : int
         Random state of k-means.
     """
@@ -124,6 +130,7 @@ class LocateParams:
     split_merged: bool = True
     add_radius_px: float = 0.75
     max_rounds: int = 5
+    deblend: bool = True
     seed: int = 0
 
     def validate(self) -> None:
@@ -160,7 +167,10 @@ class LocateResult:
     images : DataFrame
         Every particle image of every view (:func:`find_particle_images` columns) plus
         ``particle`` (row of ``particles``, -1 unassigned), ``used`` (kept by the
-        triangulation), ``res_s_mm, res_t_mm`` (calculated - measured, mm).
+        triangulation), ``res_s_mm, res_t_mm`` (calculated - measured, mm),
+        ``deblended`` (a disc of a merged region, :mod:`plenoptrack.locate.deblend`;
+        ``region`` is then the merged region's label), ``superseded`` (a merged region's
+        own image, replaced by its discs).
     info : dict
         Counts and timings.
     """
@@ -268,20 +278,16 @@ def locate_views(views: Views, model: LightFieldModel, *,
     z_lo, z_hi = _depth_limits(model, params.z_lim_mm)
     n_v = views.n_views
     uv_views = views.uv_mm
-    images = find_particle_images(
+    seg = segment_views(
         views, threshold_window_px=params.threshold_window_px, radii_mm=params.radii_mm,
         eccentricity=params.eccentricity, centroid=params.centroid,
         split_merged=params.split_merged)
+    images = seg.images
     dark = bool(images.attrs.get("dark", True))
     info["n_images"] = len(images)
     info["t_segment_s"] = time.perf_counter() - t0
     images = images.reset_index(drop=True)
-    n_img = len(images)
-    owner = np.full(n_img, -1, dtype=np.int64)  # particle of each image
-    view_of = images["view"].to_numpy(np.int64) if n_img else np.zeros(0, np.int64)
-    st_img = images[["s_mm", "t_mm"]].to_numpy(float) if n_img else np.zeros((0, 2))
-    # particles as a (P, n_views) image-index matrix (-1: none)
-    members = np.zeros((0, n_v), dtype=np.int64)
+    images["deblended"] = False
     lens = ThinLens(params.focal_length_mm, cam._need("main_lens", "magnification"))
     z_planes = np.linspace(z_lo, z_hi, params.cluster_planes)
     alphas = np.asarray(lens.alpha_from_z(z_planes), dtype=float)
@@ -289,62 +295,28 @@ def locate_views(views: Views, model: LightFieldModel, *,
         raise PlenoptrackError("the depth range includes planes with no real image")
     if len(np.unique(alphas)) != len(alphas):
         alphas = np.unique(alphas)
-    aperture = params.focal_length_mm / params.f_number
-    res = cam.resolution()
-    add_radius = params.add_radius_px * views.step_mm
-    tri = None
-    n_added_total = 0
-    cluster_info = []
-    t_cluster = t_tri = t_add = 0.0
-    for _round in range(params.max_rounds):
-        free = np.flatnonzero(owner < 0)
-        if len(free) < params.min_views:
-            break
-        tc = time.perf_counter()
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            cr = cluster_particle_images(images.iloc[free], alphas=alphas,
-                                         aperture_mm=aperture, min_views=params.min_views,
-                                         restrict_shape=params.restrict_shape,
-                                         seed=params.seed + _round,
-                                         fit_tol=0.1 if params.centroid == "weighted" else 0.2,
-                                         fit_floor_mm=0.5 * views.step_mm)
-        info.setdefault("cluster_warnings", []).extend(str(w.message) for w in caught)
-        t_cluster += time.perf_counter() - tc
-        cluster_info.append({"k_initial": cr.k_initial, "k_final": cr.k_final,
-                             "n_particles": cr.n_particles, "n_unassigned": cr.n_unassigned})
-        if cr.n_particles == 0:
-            break
-        new = np.full((cr.n_particles, n_v), -1, dtype=np.int64)
-        lab = cr.labels
-        ok = lab >= 0
-        new[lab[ok], view_of[free[ok]]] = free[ok]
-        start = len(members)
-        members = np.vstack([members, new])
-        owner[free[ok]] = start + lab[ok]
-        # triangulate the new particles (Table 14); rejected images are released
-        tt = time.perf_counter()
-        tri = _triangulate(model, members, st_img, uv_views, owner, params.min_views,
-                           tri, rows=np.arange(start, len(members)))
-        t_tri += time.perf_counter() - tt
-        # add missing particle images (Table 15), repeated while images are added
-        ta = time.perf_counter()
-        for _ in range(5):
-            added, members, owner = _add_missing(model, members, owner, tri, view_of, st_img,
-                                                 uv_views, add_radius, res, z_lo, z_hi, n_v)
-            if not len(added):
-                break
-            n_added_total += int(sum(len(a) for a in added.values()))
-            tri = _triangulate(model, members, st_img, uv_views, owner, params.min_views,
-                               tri, rows=np.array(sorted(added), dtype=np.int64))
-        t_add += time.perf_counter() - ta
-        # particles too weakly seen or outside the limits release their images
-        _drop(tri, members, owner, params.min_views, z_lo, z_hi)
+    st = _State(images, n_v)
+    ctx = _Context(model=model, params=params, alphas=alphas,
+                   aperture=params.focal_length_mm / params.f_number, res=cam.resolution(),
+                   add_radius=params.add_radius_px * views.step_mm, uv_views=uv_views,
+                   step_mm=views.step_mm, z_lo=z_lo, z_hi=z_hi, n_v=n_v)
+    _rounds(st, ctx, info)
+    if params.deblend and len(st.members):
+        td = time.perf_counter()
+        n_new = _deblend(st, seg, views, ctx, info)
+        info["n_deblended_images"] = n_new
+        info["t_deblend_s"] = time.perf_counter() - td
+        if n_new:
+            _rounds(st, ctx, info)
+    else:
+        info["n_deblended_images"] = 0
+        info["t_deblend_s"] = 0.0
+    info["n_inconsistent_removed"] = _drop_inconsistent(st, ctx)
+    images, members, owner, tri = st.images, st.members, st.owner, st.tri
+    res = ctx.res
     n_ghosts = _drop_merged_ghosts(model, members, owner, tri, images, uv_views, cam, res,
                                    z_lo, z_hi, n_v) if tri is not None else 0
-    info.update(t_cluster_s=t_cluster, t_triangulate_s=t_tri, t_add_s=t_add,
-                rounds=cluster_info, n_images_added=n_added_total,
-                n_merged_ghosts_removed=n_ghosts)
+    info["n_merged_ghosts_removed"] = n_ghosts
     keep = np.flatnonzero((members >= 0).any(axis=1)) if len(members) else np.zeros(0, int)
     ts = time.perf_counter()
     particles, img_table = _tables(images, members, owner, keep, tri, model, views, res,
@@ -352,7 +324,8 @@ def locate_views(views: Views, model: LightFieldModel, *,
     info["t_shape_s"] = time.perf_counter() - ts
     info["t_total_s"] = time.perf_counter() - t0
     info["n_particles"] = len(particles)
-    info["n_unassigned"] = int((img_table.particle < 0).sum()) if len(img_table) else 0
+    info["n_unassigned"] = (int(((img_table.particle < 0) & ~img_table.superseded).sum())
+                            if len(img_table) else 0)
     if info["n_images"] and info["n_unassigned"] > 0.1 * info["n_images"]:
         msg = (f"{info['n_unassigned']} of {info['n_images']} particle images were assigned "
                f"to no particle ({info['n_particles']} particles found): particles may lie "
@@ -361,6 +334,149 @@ def locate_views(views: Views, model: LightFieldModel, *,
         info.setdefault("warnings", []).append(msg)
         warnings.warn(msg, stacklevel=2)
     return LocateResult(particles, img_table, info)
+
+
+@dataclass
+class _State:
+    """Working state of one frame: the image pool and the particles made from it.
+
+    ``owner[i]``: particle of image ``i`` (-1 free, -2 retired: a region replaced by
+    its deblended pieces); ``members[p, view]``: image of particle ``p`` in that view
+    (-1 none)."""
+
+    images: pd.DataFrame
+    n_v: int
+    owner: np.ndarray = field(init=False)
+    members: np.ndarray = field(init=False)
+    view_of: np.ndarray = field(init=False)
+    st: np.ndarray = field(init=False)
+    tri: _Tri | None = None
+
+    def __post_init__(self) -> None:
+        self.owner = np.full(len(self.images), -1, dtype=np.int64)
+        self.members = np.zeros((0, self.n_v), dtype=np.int64)
+        self._index()
+
+    def _index(self) -> None:
+        self.view_of = self.images["view"].to_numpy(np.int64)
+        self.st = self.images[["s_mm", "t_mm"]].to_numpy(float).reshape(-1, 2)
+
+    def extend(self, new: pd.DataFrame) -> None:
+        """Append images (free)."""
+        self.images = pd.concat([self.images, new[self.images.columns]], ignore_index=True)
+        self.owner = np.concatenate([self.owner, np.full(len(new), -1, np.int64)])
+        self._index()
+
+
+@dataclass
+class _Context:
+    """What the rounds of one frame share (model, parameters, derived constants)."""
+
+    model: LightFieldModel
+    params: LocateParams
+    alphas: np.ndarray
+    aperture: float
+    res: Any
+    add_radius: float
+    uv_views: np.ndarray
+    step_mm: float
+    z_lo: float
+    z_hi: float
+    n_v: int
+
+
+def _rounds(st: _State, ctx: _Context, info: dict) -> None:
+    """Steps 3a-3d of :func:`locate_views` until no particle is added (``max_rounds``)."""
+    import time
+
+    params, n_v = ctx.params, ctx.n_v
+    for _round in range(params.max_rounds):
+        free = np.flatnonzero(st.owner == -1)
+        if len(free) < params.min_views:
+            break
+        tc = time.perf_counter()
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            cr = cluster_particle_images(st.images.iloc[free], alphas=ctx.alphas,
+                                         aperture_mm=ctx.aperture, min_views=params.min_views,
+                                         restrict_shape=params.restrict_shape,
+                                         seed=params.seed + len(info.get("rounds", [])),
+                                         fit_tol=0.1 if params.centroid == "weighted" else 0.2,
+                                         fit_floor_mm=0.5 * ctx.step_mm)
+        info.setdefault("cluster_warnings", []).extend(str(w.message) for w in caught)
+        info["t_cluster_s"] = info.get("t_cluster_s", 0.0) + time.perf_counter() - tc
+        info.setdefault("rounds", []).append(
+            {"k_initial": cr.k_initial, "k_final": cr.k_final, "n_particles": cr.n_particles,
+             "n_unassigned": cr.n_unassigned})
+        if cr.n_particles == 0:
+            break
+        new = np.full((cr.n_particles, n_v), -1, dtype=np.int64)
+        lab = cr.labels
+        ok = lab >= 0
+        new[lab[ok], st.view_of[free[ok]]] = free[ok]
+        start = len(st.members)
+        st.members = np.vstack([st.members, new])
+        st.owner[free[ok]] = start + lab[ok]
+        # triangulate the new particles (Table 14); rejected images are released
+        tt = time.perf_counter()
+        st.tri = _triangulate(ctx.model, st.members, st.st, ctx.uv_views, st.owner,
+                              params.min_views, st.tri, rows=np.arange(start, len(st.members)))
+        info["t_triangulate_s"] = info.get("t_triangulate_s", 0.0) + time.perf_counter() - tt
+        # add missing particle images (Table 15), repeated while images are added
+        ta = time.perf_counter()
+        for _ in range(5):
+            added, st.members, st.owner = _add_missing(
+                ctx.model, st.members, st.owner, st.tri, st.view_of, st.st, ctx.uv_views,
+                ctx.add_radius, ctx.res, ctx.z_lo, ctx.z_hi, n_v)
+            if not len(added):
+                break
+            info["n_images_added"] = (info.get("n_images_added", 0)
+                                      + int(sum(len(a) for a in added.values())))
+            st.tri = _triangulate(ctx.model, st.members, st.st, ctx.uv_views, st.owner,
+                                  params.min_views, st.tri,
+                                  rows=np.array(sorted(added), dtype=np.int64))
+        info["t_add_s"] = info.get("t_add_s", 0.0) + time.perf_counter() - ta
+        # particles too weakly seen or outside the limits release their images
+        _drop(st.tri, st.members, st.owner, params.min_views, ctx.z_lo, ctx.z_hi)
+
+
+def _deblend(st: _State, seg, views: Views, ctx: _Context, info: dict) -> int:
+    """Re-measure the regions that are not disc-like as unions of discs
+    (:mod:`plenoptrack.locate.deblend`). The images of regions that split are retired
+    (taken from their particles, which are re-triangulated); the pieces join the pool
+    and are first offered to the particles already located (Table 15), the rest go to
+    the next rounds of clustering. Returns the number of pieces."""
+    params = ctx.params
+    r_hi_px = params.radii_mm[1] / seg.mm_per_px
+    cand = deblend_candidates(seg, max_area_px=3 * np.pi * r_hi_px ** 2)
+    new = deblend_regions(seg, views, cand, radii_mm=params.radii_mm)
+    if not len(new):
+        return 0
+    parent = region_units(seg)["parent"]
+    split = np.flatnonzero(np.isin(parent[st.images["region"].to_numpy(np.int64) - 1],
+                                   new["region"].to_numpy()))
+    had = st.owner[split]
+    touched = np.unique(had[had >= 0])
+    for i in split[had >= 0]:
+        st.members[st.owner[i], st.view_of[i]] = -1
+    st.owner[split] = -2
+    st.extend(new)
+    if len(touched):
+        st.tri = _triangulate(ctx.model, st.members, st.st, ctx.uv_views, st.owner,
+                              params.min_views, st.tri, rows=touched)
+    for _ in range(5):
+        added, st.members, st.owner = _add_missing(
+            ctx.model, st.members, st.owner, st.tri, st.view_of, st.st, ctx.uv_views,
+            ctx.add_radius, ctx.res, ctx.z_lo, ctx.z_hi, ctx.n_v)
+        if not len(added):
+            break
+        info["n_images_added"] = (info.get("n_images_added", 0)
+                                  + int(sum(len(a) for a in added.values())))
+        st.tri = _triangulate(ctx.model, st.members, st.st, ctx.uv_views, st.owner,
+                              params.min_views, st.tri,
+                              rows=np.array(sorted(added), dtype=np.int64))
+    _drop(st.tri, st.members, st.owner, params.min_views, ctx.z_lo, ctx.z_hi)
+    return len(new)
 
 
 @dataclass
@@ -411,7 +527,7 @@ def _add_missing(model, members, owner, tri, view_of, st_img, uv_views, radius, 
     from scipy.spatial import cKDTree
 
     p_all = len(members)
-    free = np.flatnonzero(owner < 0)
+    free = np.flatnonzero(owner == -1)
     added: dict[int, list[int]] = {}
     if not len(free) or not p_all:
         return added, members, owner
@@ -452,7 +568,7 @@ def _add_missing(model, members, owner, tri, view_of, st_img, uv_views, radius, 
 
 
 def _drop_merged_ghosts(model, members, owner, tri, images, uv_views, cam, res, z_lo, z_hi,
-                        n_v, fraction: float = 0.8) -> int:
+                        n_v, fraction: float = 0.8, dup_fraction: float = 0.35) -> int:
     """Remove particles made of merged images of other particles.
 
     Where the images of two particles touch in a view they form one region whose centroid
@@ -461,8 +577,12 @@ def _drop_merged_ghosts(model, members, owner, tri, images, uv_views, cam, res, 
     particle is recognised by its images: (nearly) every one of them lies within the
     predicted image of some other, more confident particle (distance below the sum of the
     two image radii), whereas a real particle, even one partly occluded, keeps clean views
-    of its own. Particles with more than ``fraction`` of their images overlapped so are
-    dissolved (their images become unassigned). Returns the number removed.
+    of its own. A deblended image (a disc centre, :mod:`plenoptrack.locate.deblend`) is a
+    measurement of its own particle, and counts as overlapped only when it lies within
+    ``dup_fraction`` of its radius of the other particle's predicted centre (a piece of
+    that particle's image, measured twice). Particles with more than ``fraction`` of their
+    images overlapped so are dissolved (their images become unassigned). Returns the
+    number removed.
     """
     live = np.flatnonzero((members >= 0).any(axis=1) & np.isfinite(tri.xyz[:, 0]))
     if len(live) < 2:
@@ -470,6 +590,7 @@ def _drop_merged_ghosts(model, members, owner, tri, images, uv_views, cam, res, 
     mag = abs(float(cam._need("main_lens", "magnification")))
     rad = images["radius_mm"].to_numpy(float) * mag  # image radius on the microlens plane
     st = images[["s_mm", "t_mm"]].to_numpy(float)
+    deblended = images["deblended"].to_numpy(bool)
     r_p = np.array([np.nanmedian(rad[members[p][members[p] >= 0]]) for p in live])
     conf = confidence(tri.n_used[live], n_v, tri.d_mm[live], tri.xyz[live, 2],
                       max(z_hi - z_lo, 1e-9), res.dz_mm)
@@ -488,13 +609,41 @@ def _drop_merged_ghosts(model, members, owner, tri, images, uv_views, cam, res, 
         if not len(others):
             continue
         d = np.hypot(*(st[imgs[have]][None, :, :] - pred[others][:, have, :]).transpose(2, 0, 1))
-        overlapped = (d < (r_p[others][:, None] + rad[imgs[have]][None, :])).any(axis=0)
+        r_img = rad[imgs[have]][None, :]
+        # a merged centroid lies within the other particle's image; a deblended disc
+        # centre is a measurement of its own unless it coincides with the other's centre
+        near = np.where(deblended[imgs[have]][None, :], d < dup_fraction * r_img,
+                        d < r_p[others][:, None] + r_img)
+        overlapped = near.any(axis=0)
         if overlapped.mean() > fraction:
             owner[imgs[have]] = -1
             members[p] = -1
             alive[a] = False
             removed += 1
     return removed
+
+
+def _drop_inconsistent(st: _State, ctx: _Context, factor: float = 4.0,
+                       floor_px: float = 0.25) -> int:
+    """Dissolve particles whose images are not those of one point: a reprojection RMS
+    above ``factor`` times the frame's median RMS (and above ``floor_px`` view pixels).
+
+    The rejection of Table 14 is relative to a particle's own residual scale, so a set of
+    images that are uniformly inconsistent (pieces of different particles combined) is
+    not caught by it. On the dense simulated fields of ``benchmarks/bench_locate.py`` the
+    RMS of true particles is at most 3.0 times the median, that of such mixtures 4.3-15
+    times. Returns the number dissolved."""
+    if st.tri is None:
+        return 0
+    live = np.flatnonzero((st.members >= 0).any(axis=1) & np.isfinite(st.tri.rms))
+    if len(live) < 3:
+        return 0
+    limit = max(factor * float(np.median(st.tri.rms[live])), floor_px * ctx.step_mm)
+    bad = live[st.tri.rms[live] > limit]
+    for p in bad:
+        st.owner[st.members[p][st.members[p] >= 0]] = -1
+        st.members[p] = -1
+    return len(bad)
 
 
 def _drop(tri, members, owner, min_views, z_lo, z_hi) -> np.ndarray:
@@ -519,8 +668,9 @@ def _tables(images, members, owner, keep, tri, model, views, res, n_v, z_lo, z_h
     img = images.copy()
     new_id = np.full(len(members) + 1, -1, dtype=np.int64)
     new_id[keep] = np.arange(p)
-    img["particle"] = new_id[owner] if len(img) else np.zeros(0, np.int64)
+    img["particle"] = new_id[np.maximum(owner, -1)] if len(img) else np.zeros(0, np.int64)
     img["used"] = img["particle"] >= 0
+    img["superseded"] = owner == -2 if len(img) else np.zeros(0, bool)
     if p == 0:
         particles = pd.DataFrame({c: pd.Series(dtype=float) for c in PARTICLE_COLUMNS})
         particles["n_views"] = particles["n_views"].astype(np.int64)

@@ -12,6 +12,7 @@ use one mechanism:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,7 +25,7 @@ from scipy.spatial import cKDTree
 from plenoptrack.camera import Camera
 
 __all__ = ["CalibratedRig", "Score", "clean_views", "score_particles",
-           "simulated_calibration"]
+           "simulated_calibration", "visible_views"]
 
 
 @dataclass
@@ -195,3 +196,50 @@ def clean_views(truth: pd.DataFrame, model, uv_mm: np.ndarray, *, magnification:
                 bad[i] = bad[j] = True
         clean += ~bad
     return clean
+
+
+def visible_views(truth: pd.DataFrame, model, views, *, magnification: float,
+                  margin_px: float = 2.0) -> np.ndarray:
+    """Number of views in which each sphere's whole image lies inside the view's valid
+    area (on the view grid and on valid pixels, the disc of radius ``|M| d / 2`` grown by
+    ``margin_px`` view pixels for the blur at ``model.project(centre, uv)``).
+
+    A sphere at the edge of the field is imaged partly outside the microlens array in
+    many views; per-view segmentation rejects partial images (their centroids are
+    biased), so a sphere with fewer such views than a locator's ``min_views`` is outside
+    the measurement volume, whatever the method.
+
+    Parameters
+    ----------
+    truth : DataFrame
+        ``x_mm, y_mm, z_mm, diameter_mm`` (target frame).
+    model : LightFieldModel
+        The calibration (or the rig's true model) that projects centres to ``(s, t)``.
+    views : plenoptrack.lightfield.Views
+        The perspective views (their valid pixels and ``uv_mm``).
+    magnification : float
+        Nominal magnification (image radius on the microlens plane).
+    margin_px : float
+        Growth of the disc, view px.
+    """
+    xyz = truth[["x_mm", "y_mm", "z_mm"]].to_numpy(float)
+    n, v = len(xyz), views.n_views
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    uv = np.asarray(views.uv_mm, float)
+    st = model.project(np.repeat(xyz, v, axis=0), np.tile(uv, (n, 1))).reshape(n, v, 2)
+    row, col = views.pixel_of_st(st[..., 0], st[..., 1])
+    r_px = (0.5 * abs(magnification) * truth["diameter_mm"].to_numpy(float) / views.step_mm
+            + margin_px)
+    valid = np.isfinite(np.asarray(views.images))
+    n_r, n_c = valid.shape[1:]
+    out = np.zeros(n, dtype=np.int64)
+    for i in range(n):
+        for m in range(v):
+            r0, r1 = math.floor(row[i, m] - r_px[i]), math.ceil(row[i, m] + r_px[i])
+            c0, c1 = math.floor(col[i, m] - r_px[i]), math.ceil(col[i, m] + r_px[i])
+            if r0 < 0 or c0 < 0 or r1 >= n_r or c1 >= n_c:
+                continue
+            out[i] += bool(valid[m, r0:r1 + 1, c0:c1 + 1].all())
+    return out
+

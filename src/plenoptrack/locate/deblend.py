@@ -1,0 +1,583 @@
+"""Deblending of merged particle images: a region is fitted as the union of 1-3 discs.
+
+Where the images of two or three particles overlap in a view, thresholding gives one
+region whose centroid lies between them; splitting along necks
+(:func:`plenoptrack.segment.find_particle_images` ``split_merged``) separates touching
+images but not overlapping ones. In a dense field a particle can overlap a neighbour in
+every view (both near one line of sight, or a group of three), and then neither is
+located. :func:`deblend_regions` re-measures such regions with an image model:
+
+``x(p) = a * (1 - prod_k (1 - D_k(p))) + b``,  ``D_k(p) = Phi((r_k - |p - c_k|) / w_k)``
+
+the flattened signal ``x`` (particles positive) of every pixel ``p`` of the region's
+bounding box (grown by ``pad_px``; pixels of other regions are left out) is that of
+opaque discs of centre ``c_k``, radius ``r_k`` and edge blur ``w_k`` (``Phi`` the normal
+CDF: a disc convolved with a Gaussian edge, the view's sub-aperture defocus and pixel
+integration), contrast ``a`` and offset ``b``. The fits (``K = 1, 2, 3``) run as one
+batched Levenberg-Marquardt over all regions (analytic Jacobian). ``K + 1`` discs replace
+``K`` when they lower the residual sum of squares to below ``gain`` times that of ``K``
+discs, the ``K``-disc residual is well above the noise, and every disc is plausible: a
+radius within the limits, a centre inside the region, and at least ``min_visible`` of
+its area not covered by the other discs (a disc hidden behind another is not measured).
+
+The disc centres are the particle-image centres (unbiased by the overlap, unlike the
+region's centroid); they are returned as particle images in the
+:data:`plenoptrack.segment.COLUMNS` format with ``region`` the label they came from, so
+the clustering, triangulation and the adding of missing images treat them like any other.
+The locator runs this on the regions left unexplained once every particle with clean
+views has been located (:func:`plenoptrack.locate.perspective.locate_views`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pandas as pd
+from numba import njit, prange
+from scipy.special import ndtr
+
+from plenoptrack.segment import COLUMNS, Segmentation
+
+__all__ = ["deblend_candidates", "deblend_regions", "fit_discs", "region_units"]
+
+_INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
+_INV_SQRT_2 = 1.0 / math.sqrt(2.0)
+_MIN_BLUR_PX = 0.3
+_MAX_BLUR_PX = 3.0
+_CHUNK = 128  # regions fitted together
+
+
+def _unpack(p: np.ndarray, k: int):
+    d = p[:, : 4 * k].reshape(len(p), k, 4)
+    return d[..., 0], d[..., 1], d[..., 2], d[..., 3], p[:, 4 * k], p[:, 4 * k + 1]
+
+
+def _model(p: np.ndarray, rc: np.ndarray, k: int) -> np.ndarray:
+    """Model values (B, P) of the disc union at pixel coordinates ``rc`` (B, P, 2)."""
+    row, col, rad, blur, a, b = _unpack(p, k)
+    dr = rc[:, :, None, 0] - row[:, None, :]  # (B, P, K)
+    dc = rc[:, :, None, 1] - col[:, None, :]
+    d = np.sqrt(dr * dr + dc * dc + 1e-9)
+    cover = ndtr((rad[:, None, :] - d) / blur[:, None, :])
+    return a[:, None] * (1.0 - np.prod(1.0 - cover, axis=2)) + b[:, None]
+
+
+@njit(cache=True)
+def _pixel(p, k, r, c, grad, jv, miss):  # pragma: no cover - numba
+    """Model value at pixel (r, c); its gradient in ``jv`` when ``grad`` (``miss``: a
+    work array of length ``k``)."""
+    a = p[4 * k]
+    prod = 1.0
+    for q in range(k):
+        dr = r - p[4 * q]
+        dc = c - p[4 * q + 1]
+        d = math.sqrt(dr * dr + dc * dc + 1e-9)
+        z = (p[4 * q + 2] - d) / p[4 * q + 3]
+        miss[q] = 0.5 * math.erfc(z * _INV_SQRT_2)  # 1 - Phi(z)
+        prod *= miss[q]
+    t = 1.0 - prod
+    if grad:
+        for q in range(k):
+            dr = r - p[4 * q]
+            dc = c - p[4 * q + 1]
+            d = math.sqrt(dr * dr + dc * dc + 1e-9)
+            blur = p[4 * q + 3]
+            z = (p[4 * q + 2] - d) / blur
+            others = 1.0
+            for j in range(k):
+                if j != q:
+                    others *= miss[j]
+            g = a * others * _INV_SQRT_2PI * math.exp(-0.5 * z * z) / blur
+            jv[4 * q] = g * dr / d
+            jv[4 * q + 1] = g * dc / d
+            jv[4 * q + 2] = g
+            jv[4 * q + 3] = -g * z
+        jv[4 * k] = t
+        jv[4 * k + 1] = 1.0
+    return a * t + p[4 * k + 1]
+
+
+@njit(cache=True)
+def _clamp1(p, k, lo, hi, r_max):  # pragma: no cover - numba
+    for q in range(k):
+        p[4 * q] = min(max(p[4 * q], lo[0]), hi[0])
+        p[4 * q + 1] = min(max(p[4 * q + 1], lo[1]), hi[1])
+        p[4 * q + 2] = min(max(p[4 * q + 2], 0.5), r_max)
+        p[4 * q + 3] = min(max(p[4 * q + 3], _MIN_BLUR_PX), _MAX_BLUR_PX)
+
+
+@njit(cache=True)
+def _normal(p, k, rc, x, w, n, A, g):  # pragma: no cover - numba
+    """Normal equations ``A = J^T J``, ``g = J^T r`` and the SSE at ``p``."""
+    Q = 4 * k + 2
+    jv = np.empty(Q)
+    miss = np.empty(k)
+    A[:] = 0.0
+    g[:] = 0.0
+    sse = 0.0
+    for i in range(n):
+        if w[i] <= 0:
+            continue
+        res = _pixel(p, k, rc[i, 0], rc[i, 1], True, jv, miss) - x[i]
+        sse += res * res
+        for a in range(Q):
+            g[a] += jv[a] * res
+            for b in range(a + 1):
+                A[a, b] += jv[a] * jv[b]
+    for a in range(Q):
+        for b in range(a):
+            A[b, a] = A[a, b]
+    return sse
+
+
+@njit(cache=True)
+def _sse(p, k, rc, x, w, n):  # pragma: no cover - numba
+    jv = np.empty(1)
+    miss = np.empty(k)
+    sse = 0.0
+    for i in range(n):
+        if w[i] > 0:
+            res = _pixel(p, k, rc[i, 0], rc[i, 1], False, jv, miss) - x[i]
+            sse += res * res
+    return sse
+
+
+@njit(parallel=True, cache=True)
+def _lm_kernel(rc, x, w, npx, P, k, n_iter, r_max, sse_out):  # pragma: no cover - numba
+    """Levenberg-Marquardt of every row of ``P`` (in place), parallel over regions."""
+    Q = 4 * k + 2
+    for b in prange(P.shape[0]):
+        n = npx[b]
+        lo = np.empty(2)
+        hi = np.empty(2)
+        lo[:] = np.inf
+        hi[:] = -np.inf
+        for i in range(n):
+            if w[b, i] > 0:
+                for j in range(2):
+                    lo[j] = min(lo[j], rc[b, i, j])
+                    hi[j] = max(hi[j], rc[b, i, j])
+        p = P[b].copy()
+        _clamp1(p, k, lo, hi, r_max[b])
+        A = np.empty((Q, Q))
+        g = np.empty(Q)
+        M = np.empty((Q, Q))
+        sse = _normal(p, k, rc[b], x[b], w[b], n, A, g)
+        lam = 1e-2
+        for _ in range(n_iter):
+            for a in range(Q):
+                for c in range(Q):
+                    M[a, c] = A[a, c]
+                M[a, a] += lam * A[a, a] + 1e-9
+            ok = True
+            for a in range(Q):
+                if not np.isfinite(M[a, a]):
+                    ok = False
+            if not ok:
+                break
+            step = np.linalg.solve(M, -g)
+            pn = p + step
+            _clamp1(pn, k, lo, hi, r_max[b])
+            sn = _sse(pn, k, rc[b], x[b], w[b], n)
+            if sn < sse:
+                rel = (sse - sn) / max(sse, 1e-300)
+                p = pn
+                lam = max(lam / 3.0, 1e-7)
+                sse = _normal(p, k, rc[b], x[b], w[b], n, A, g)
+                if rel < 1e-4:
+                    break
+            else:
+                lam *= 4.0
+                if lam > 1e6:
+                    break
+        P[b] = p
+        sse_out[b] = sse
+
+
+def fit_discs(rc: np.ndarray, x: np.ndarray, w: np.ndarray, p0: np.ndarray, k: int, *,
+              n_iter: int = 30, r_max_px: np.ndarray | float = np.inf
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """Levenberg-Marquardt fit of ``k`` opaque discs to each of a batch of image patches.
+
+    Parameters
+    ----------
+    rc : ndarray, shape (B, P, 2)
+        Pixel coordinates ``(row, col)`` of each patch's pixels, view px (padded).
+    x : ndarray, shape (B, P)
+        Signal of those pixels (particles positive, background near 0).
+    w : ndarray, shape (B, P)
+        Weights: 1 for a fitted pixel, 0 for padding or a pixel left out.
+    p0 : ndarray, shape (B, 4 k + 2)
+        Initial parameters: per disc ``row, col, radius, blur`` (px), then ``a, b``.
+    k : int
+        Number of discs.
+    n_iter : int
+        Most iterations.
+    r_max_px : float or ndarray (B,)
+        Largest radius allowed, px. Centres are kept within the patch's fitted pixels,
+        blurs within 0.3-3 px.
+
+    Returns
+    -------
+    params : ndarray, shape (B, 4 k + 2)
+    sse : ndarray, shape (B,)
+        Residual sum of squares over the fitted pixels.
+    """
+    p = np.array(p0, dtype=np.float64, copy=True)
+    B = len(p)
+    if B == 0:
+        return p, np.zeros(0)
+    ww = np.where(np.isfinite(x), w, 0.0).astype(np.float64)
+    xx = np.where(ww > 0, x, 0.0).astype(np.float64)
+    rcc = np.ascontiguousarray(rc, dtype=np.float64)
+    npx = np.full(B, rc.shape[1], dtype=np.int64)
+    r_max = np.broadcast_to(np.asarray(r_max_px, float), (B,)).astype(np.float64)
+    sse = np.zeros(B)
+    _lm_kernel(rcc, xx, ww, npx, p, int(k), int(n_iter), r_max, sse)
+    return p, sse
+
+
+def region_units(seg: Segmentation) -> dict[str, np.ndarray]:
+    """Properties of the connected regions of a segmentation (before any splitting of
+    merged regions; a region cut into pieces is one unit).
+
+    Returns
+    -------
+    dict of ndarray, index ``k`` is the unit of label ``k + 1`` (only the entries of
+    labels that are their own ``parent`` are meaningful)
+        ``parent`` (per label), ``n_pieces``, ``area_px``, ``row``, ``col`` (binary
+        centroid), ``mu_rr, mu_cc, mu_rc`` (central second moments / area), ``bbox``,
+        ``peak``, ``view``.
+    """
+    props = seg.props
+    n = len(props["area_px"])
+    parent = np.asarray(props.get("parent", np.arange(1, n + 1)), dtype=np.int64)
+    g = parent - 1
+    a = props["area_px"].astype(float)
+    A = np.bincount(g, a, minlength=n)
+    As = np.maximum(A, 1.0)
+    r = np.bincount(g, a * props["row_binary"], minlength=n) / As
+    c = np.bincount(g, a * props["col_binary"], minlength=n) / As
+    dr, dc = props["row_binary"] - r[g], props["col_binary"] - c[g]
+    mu_rr = np.bincount(g, a * (props["mu_rr"] + dr * dr), minlength=n) / As
+    mu_cc = np.bincount(g, a * (props["mu_cc"] + dc * dc), minlength=n) / As
+    mu_rc = np.bincount(g, a * (props["mu_rc"] + dr * dc), minlength=n) / As
+    bbox = props["bbox"].copy()
+    for j, f in ((0, np.minimum), (1, np.minimum), (2, np.maximum), (3, np.maximum)):
+        f.at(bbox[:, j], g, props["bbox"][:, j])
+    peak = props["peak"].copy()
+    np.maximum.at(peak, g, props["peak"])
+    return {"parent": parent, "n_pieces": np.bincount(g, minlength=n), "area_px": A,
+            "row": r, "col": c, "mu_rr": mu_rr, "mu_cc": mu_cc, "mu_rc": mu_rc,
+            "bbox": bbox, "peak": peak, "view": props["view"]}
+
+
+def deblend_candidates(seg: Segmentation, *, min_area_px: int = 8,
+                       max_area_px: float = np.inf, min_polar: float = 1.04,
+                       units: dict | None = None) -> np.ndarray:
+    """Connected regions worth deblending (their ``parent`` labels): at least
+    ``min_area_px`` and at most ``max_area_px`` pixels, and either cut into pieces by
+    the splitting of merged regions or not disc-like, i.e. a normalised polar moment of
+    inertia ``2 pi (mu_rr + mu_cc + 1/6) / area`` of at least ``min_polar`` (1 for a
+    disc; on the simulator 95 % of single particle images are below 1.04 and 87 % of
+    the regions of two overlapping images above it)."""
+    if not seg.props or seg.labels is None:
+        return np.zeros(0, dtype=np.int64)
+    u = units if units is not None else region_units(seg)
+    own = u["parent"] == np.arange(1, len(u["parent"]) + 1)
+    area = u["area_px"]
+    polar = 2.0 * np.pi * (u["mu_rr"] + u["mu_cc"] + 1.0 / 6.0) / np.maximum(area, 1)
+    ok = own & (area >= min_area_px) & (area <= max_area_px)
+    ok &= (polar >= min_polar) | (u["n_pieces"] > 1)
+    return np.flatnonzero(ok) + 1
+
+
+def _patches(seg: Segmentation, units: dict, labels: np.ndarray, pad: int):
+    """Pixel coordinates, signal and weights of each unit's bounding box grown by ``pad``
+    (clipped to the view), padded to a common length. Weight 1: a valid pixel of the unit
+    or of the background. Units within one pixel of the view's edge or of an invalid
+    pixel are dropped (partial images)."""
+    lab, sig = seg.labels, seg.signal
+    n_v, n_r, n_c = lab.shape
+    bbox = units["bbox"]
+    view = units["view"]
+    parent0 = np.concatenate([[0], units["parent"]])  # parent of label, 0 -> 0
+    keep, boxes = [], []
+    for L in labels:
+        i = L - 1
+        b0, b1, b2, b3 = bbox[i]
+        if b0 < 1 or b1 < 1 or b2 > n_r - 2 or b3 > n_c - 2:
+            continue
+        m = view[i]
+        r0, c0 = max(b0 - pad, 0), max(b1 - pad, 0)
+        r1, c1 = min(b2 + pad, n_r - 1), min(b3 + pad, n_c - 1)
+        patch = sig[m, r0:r1 + 1, c0:c1 + 1]
+        bad = ~np.isfinite(patch)
+        if bad.any():
+            mine = parent0[lab[m, r0:r1 + 1, c0:c1 + 1]] == L
+            near = mine.copy()
+            near[1:] |= mine[:-1]
+            near[:-1] |= mine[1:]
+            near[:, 1:] |= near[:, :-1].copy()
+            near[:, :-1] |= near[:, 1:].copy()
+            if (near & bad).any():
+                continue
+        keep.append(L)
+        boxes.append((m, r0, c0, r1, c1))
+    if not keep:
+        return np.zeros(0, np.int64), None
+    sizes = [(b[3] - b[1] + 1) * (b[4] - b[2] + 1) for b in boxes]
+    P = max(sizes)
+    B = len(keep)
+    rc = np.zeros((B, P, 2))
+    x = np.zeros((B, P))
+    w = np.zeros((B, P))
+    for j, ((m, r0, c0, r1, c1), L) in enumerate(zip(boxes, keep, strict=True)):
+        rr, cc = np.mgrid[r0:r1 + 1, c0:c1 + 1]
+        n = rr.size
+        rc[j, :n, 0] = rr.ravel()
+        rc[j, :n, 1] = cc.ravel()
+        vals = sig[m, r0:r1 + 1, c0:c1 + 1].ravel() - seg.level[m]
+        own = parent0[lab[m, r0:r1 + 1, c0:c1 + 1].ravel()]
+        ok = ((own == L) | (own == 0)) & np.isfinite(vals)
+        x[j, :n] = np.where(ok, vals, 0.0)
+        w[j, :n] = ok
+        rc[j, n:] = rc[j, 0]
+    return np.asarray(keep, dtype=np.int64), (rc, x, w)
+
+
+def _overlap_area(r1, r2, d):
+    """Area of the intersection of two discs of radii r1, r2 at centre distance d."""
+    r1, r2, d = np.broadcast_arrays(*(np.asarray(v, float) for v in (r1, r2, d)))
+    out = np.zeros(r1.shape)
+    full = d <= np.abs(r1 - r2)
+    out[full] = np.pi * np.minimum(r1, r2)[full] ** 2
+    part = (d < r1 + r2) & ~full
+    if part.any():
+        a, b, s = r1[part], r2[part], d[part]
+        c1 = np.clip((s * s + a * a - b * b) / (2 * s * a), -1, 1)
+        c2 = np.clip((s * s + b * b - a * a) / (2 * s * b), -1, 1)
+        k = (-s + a + b) * (s + a - b) * (s - a + b) * (s + a + b)
+        out[part] = a * a * np.arccos(c1) + b * b * np.arccos(c2) - 0.5 * np.sqrt(
+            np.maximum(k, 0))
+    return out
+
+
+def _plausible(p: np.ndarray, k: int, lab_in, r_lim_px, min_visible: float) -> np.ndarray:
+    """Which ``k``-disc fits are plausible (see the module docstring)."""
+    row, col, rad, _, a, _ = _unpack(p, k)
+    ok = (a > 0) & np.all((rad >= r_lim_px[0]) & (rad <= r_lim_px[1]), axis=1)
+    ok &= np.all(lab_in, axis=1)
+    for q in range(k):
+        covered = np.zeros(len(p))
+        for j in range(k):
+            if j == q:
+                continue
+            dist = np.hypot(row[:, q] - row[:, j], col[:, q] - col[:, j])
+            covered += _overlap_area(rad[:, q], rad[:, j], dist)
+        ok &= covered <= (1.0 - min_visible) * np.pi * rad[:, q] ** 2
+    return ok
+
+
+def _centres_in_region(seg: Segmentation, units: dict, labels: np.ndarray, p: np.ndarray,
+                       k: int) -> np.ndarray:
+    """(B, k): whether each disc centre falls on a pixel of its unit (or next to one)."""
+    row, col, *_ = _unpack(p, k)
+    view = units["view"][labels - 1]
+    parent0 = np.concatenate([[0], units["parent"]])
+    n_v, n_r, n_c = seg.labels.shape
+    out = np.zeros((len(p), k), dtype=bool)
+    for dr in (-1, 0, 1):
+        for dc in (-1, 0, 1):
+            r = np.clip(np.rint(row).astype(np.int64) + dr, 0, n_r - 1)
+            c = np.clip(np.rint(col).astype(np.int64) + dc, 0, n_c - 1)
+            out |= parent0[seg.labels[view[:, None], r, c]] == labels[:, None]
+    return out
+
+
+def deblend_regions(seg: Segmentation, views, labels: np.ndarray, *,
+                    radii_mm: tuple[float, float] = (0.01, 2.0), max_components: int = 3,
+                    gain: float = 0.3, noise_factor: float = 6.0,
+                    min_visible: float = 0.25, pad_px: int = 2) -> pd.DataFrame:
+    """Split merged regions into the particle images they are made of.
+
+    Parameters
+    ----------
+    seg : Segmentation
+        The segmentation the regions come from (:func:`plenoptrack.segment.segment_views`).
+    views : plenoptrack.lightfield.Views
+        The views it was made from (aperture points, pixel -> ``(s, t)``).
+    labels : ndarray of int
+        Connected regions to examine, by their ``parent`` label (e.g.
+        :func:`deblend_candidates`); a region cut into pieces by the splitting of merged
+        regions is fitted whole.
+    radii_mm : (float, float)
+        Accepted disc radius, object-space mm (as the segmentation's limits).
+    max_components : int
+        Most discs per region (2-3).
+    gain : float
+        ``K + 1`` discs replace ``K`` when their residual sum of squares is below
+        ``gain`` times that of ``K`` discs ...
+    noise_factor : float
+        ... and the ``K``-disc residual exceeds ``noise_factor`` times the noise
+        expectation (pixels x the view's noise variance). Measured on dense simulated
+        fields (3 frames, 97 views, 6100 regions, ``benchmarks/bench_locate.py`` rig):
+        for single particle images the one-disc residual is a median 2.9 (95 %: 9)
+        noise expectations and the two-disc gain a median 0.84; for two overlapping
+        images 50 and 0.06. With the defaults 0.25 % of single images are split and 87 %
+        of pairs (with the candidate test of :func:`deblend_candidates`).
+    min_visible : float
+        Least fraction of a disc's area not covered by the other discs.
+    pad_px : int
+        Growth of the region's bounding box for the fit, px.
+
+    Returns
+    -------
+    DataFrame
+        One row per disc of every region that holds two or more (:data:`COLUMNS`; the
+        centroid columns hold the disc centre, ``area_px`` its area ``pi r^2``,
+        ``contrast`` the fitted ``a``, ``eccentricity`` 0, ``region`` the parent label),
+        plus ``deblended`` (True) and ``n_components``. Regions that are one disc give no
+        rows.
+    """
+    labels = np.asarray(labels, dtype=np.int64)
+    empty = pd.DataFrame({c: pd.Series(dtype=float) for c in [*COLUMNS, "n_components"]})
+    empty["deblended"] = pd.Series(dtype=bool)
+    if not len(labels) or seg.labels is None or max_components < 2:
+        return empty
+    units = region_units(seg)
+    # regions of similar size are fitted together (the patches are padded to the largest)
+    bb = units["bbox"][labels - 1]
+    size = (bb[:, 2] - bb[:, 0] + 1 + 2 * pad_px) * (bb[:, 3] - bb[:, 1] + 1 + 2 * pad_px)
+    labels = labels[np.argsort(size, kind="stable")]
+    parts = []
+    for chunk in np.array_split(labels, max(1, math.ceil(len(labels) / _CHUNK))):
+        found = _deblend_chunk(seg, units, views, chunk, radii_mm, min(max_components, 3),
+                               gain, noise_factor, min_visible, pad_px)
+        if found is not None:
+            parts.append(found)
+    if not parts:
+        return empty
+    out = pd.concat(parts, ignore_index=True)
+    return out.sort_values(["view", "region"], kind="stable", ignore_index=True)
+
+
+def _piece_init(seg: Segmentation, units: dict, labels: np.ndarray, k: int,
+                p_fallback: np.ndarray) -> np.ndarray:
+    """Initial ``k``-disc parameters from the pieces of units cut into exactly ``k``
+    pieces (their centroids and equivalent radii); ``p_fallback`` rows elsewhere."""
+    p = p_fallback.copy()
+    props = seg.props
+    parent = units["parent"]
+    sel = np.flatnonzero(units["n_pieces"][labels - 1] == k)
+    if not len(sel):
+        return p
+    idx = np.flatnonzero(np.isin(parent, labels[sel]))
+    pos = {int(L): j for j, L in enumerate(labels)}
+    slot = np.zeros(len(labels), dtype=np.int64)
+    for i in idx:
+        j = pos[int(parent[i])]
+        q = slot[j]
+        p[j, 4 * q] = props["row_binary"][i]
+        p[j, 4 * q + 1] = props["col_binary"][i]
+        p[j, 4 * q + 2] = max(math.sqrt(props["area_px"][i] / math.pi), 1.0)
+        p[j, 4 * q + 3] = 0.8
+        slot[j] += 1
+    return p
+
+
+def _deblend_chunk(seg, units, views, labels, radii_mm, max_components, gain, noise_factor,
+                   min_visible, pad_px) -> pd.DataFrame | None:
+    labels, data = _patches(seg, units, labels, pad_px)
+    if data is None:
+        return None
+    rc, x, w = data
+    mm_px = float(seg.mm_per_px)
+    r_lim = (radii_mm[0] / mm_px, radii_mm[1] / mm_px)
+    i = labels - 1
+    view = units["view"][i]
+    n_eff = w.sum(axis=1)
+    noise_sse = noise_factor * n_eff * seg.noise[view] ** 2
+    # K = 1 from the region's moments
+    mu_rr, mu_cc, mu_rc = units["mu_rr"][i], units["mu_cc"][i], units["mu_rc"][i]
+    r_bin, c_bin = units["row"][i], units["col"][i]
+    area = units["area_px"][i]
+    a0 = np.maximum(units["peak"][i] - seg.level[view], 1e-6)
+    r_cap = 1.5 * r_lim[1] + 2.0
+    blur0 = np.full(len(i), 0.8)
+    p1 = np.column_stack([r_bin, c_bin, np.sqrt(area / np.pi), blur0, a0, np.zeros(len(i))])
+    p1, sse1 = fit_discs(rc, x, w, p1, 1, r_max_px=r_cap)
+    # K = 2 (where one disc leaves more than the noise): from the pieces of a region cut
+    # in two, otherwise from the second moments (two discs on the major axis)
+    j2 = np.flatnonzero(sse1 > noise_sse)
+    tr = 0.5 * (mu_rr + mu_cc)
+    disc = np.sqrt(0.25 * (mu_rr - mu_cc) ** 2 + mu_rc ** 2)
+    l1, l2 = tr + disc, np.maximum(tr - disc, 0.05)
+    theta = 0.5 * np.arctan2(2 * mu_rc, mu_cc - mu_rr)  # major axis from +col to +row
+    h = np.sqrt(np.maximum(l1 - l2, 0.25))
+    er, ec = np.sin(theta), np.cos(theta)
+    r2 = np.maximum(2.0 * np.sqrt(l2), 1.0)
+    p2 = np.column_stack([r_bin - h * er, c_bin - h * ec, r2, blur0,
+                          r_bin + h * er, c_bin + h * ec, r2, blur0, p1[:, 4], p1[:, 5]])
+    p2 = _piece_init(seg, units, labels, 2, p2)
+    sse2 = np.full(len(i), np.inf)
+    p2[j2], sse2[j2] = fit_discs(rc[j2], x[j2], w[j2], p2[j2], 2, r_max_px=r_cap)
+    ok2 = sse2 < gain * sse1
+    ok2 &= _plausible(p2, 2, _centres_in_region(seg, units, labels, p2, 2), r_lim,
+                      min_visible)
+    best_k = np.where(ok2, 2, 1)
+    best_p = {2: p2}
+    if max_components >= 3 and (ok2 & (sse2 > noise_sse)).any():
+        j3 = np.flatnonzero(ok2 & (sse2 > noise_sse))
+        # third disc where the two-disc model leaves the most signal unexplained (or the
+        # pieces of a region cut in three)
+        xh = _model(p2[j3], rc[j3], 2)
+        miss = np.where(w[j3] > 0, x[j3] - xh, -np.inf)
+        at = np.argmax(miss, axis=1)
+        pos = rc[j3, at]
+        rr = np.minimum(p2[j3, 2], p2[j3, 6])
+        p3 = np.column_stack([p2[j3, :8], pos[:, 0], pos[:, 1], rr, np.full(len(j3), 0.8),
+                              p2[j3, 8], p2[j3, 9]])
+        p3 = _piece_init(seg, units, labels[j3], 3, p3)
+        p3, sse3 = fit_discs(rc[j3], x[j3], w[j3], p3, 3, r_max_px=r_cap)
+        ok3 = sse3 < gain * sse2[j3]
+        ok3 &= _plausible(p3, 3, _centres_in_region(seg, units, labels[j3], p3, 3), r_lim,
+                          min_visible)
+        best_k[j3[ok3]] = 3
+        full3 = np.zeros((len(labels), 14))
+        full3[j3] = p3
+        best_p[3] = full3
+    rows = []
+    for k in (2, 3):
+        sel = np.flatnonzero(best_k == k)
+        if not len(sel):
+            continue
+        row, col, rad, _, a, _ = _unpack(best_p[k][sel], k)
+        for q in range(k):
+            rows.append(pd.DataFrame({
+                "view": view[sel], "row": row[:, q], "col": col[:, q], "rad": rad[:, q],
+                "contrast": a, "region": labels[sel], "n_components": k}))
+    if not rows:
+        return None
+    d = pd.concat(rows, ignore_index=True)
+    v = d["view"].to_numpy(np.int64)
+    s, t = views.st_of_pixel(d["row"].to_numpy(), d["col"].to_numpy())
+    uv = np.asarray(views.uv_mm, float)
+    rad = d["rad"].to_numpy()
+    area_px = np.pi * rad ** 2
+    n_r, n_c = seg.labels.shape[1:]
+    out = pd.DataFrame({
+        "view": v, "u_mm": uv[v, 0], "v_mm": uv[v, 1], "row": d["row"], "col": d["col"],
+        "s_mm": s, "t_mm": t, "area_px": np.rint(area_px).astype(np.int64),
+        "area_mm2": area_px * mm_px ** 2, "radius_mm": rad * mm_px, "eccentricity": 0.0,
+        "orientation_deg": 0.0,
+        "bbox_r0": np.clip(np.floor(d["row"] - rad), 0, n_r - 1).astype(np.int64),
+        "bbox_c0": np.clip(np.floor(d["col"] - rad), 0, n_c - 1).astype(np.int64),
+        "bbox_r1": np.clip(np.ceil(d["row"] + rad) + 1, 1, n_r).astype(np.int64),
+        "bbox_c1": np.clip(np.ceil(d["col"] + rad) + 1, 1, n_c).astype(np.int64),
+        "row_binary": d["row"], "col_binary": d["col"], "contrast": d["contrast"],
+        "region": d["region"].astype(np.int64), "n_components": d["n_components"],
+    })
+    out["deblended"] = True
+    return out
