@@ -59,6 +59,10 @@ def locate_cmd(
         "--split-merged/--no-split-merged",
         help="Split touching particle images along their necks (off: the seed's "
         "segmentation).")] = True,
+    deblend: Annotated[bool, typer.Option(
+        "--deblend/--no-deblend",
+        help="Re-measure merged particle images as unions of discs and locate the "
+        "particles hidden in them (off: the seed's method).")] = True,
     camera: Annotated[Path | None, typer.Option("--camera", help="Camera TOML.")] = None,
     images_out: Annotated[Path | None, typer.Option(
         "--images", help="Also write every particle image of every view (.csv/.parquet).")]
@@ -81,7 +85,8 @@ def locate_cmd(
         z_lim_mm=z_lim, samples1d=samples1d, radii_mm=radii, focal_length_mm=focal_length_mm,
         f_number=f_number, eccentricity=eccentricity, threshold_window_px=threshold_window,
         cluster_planes=cluster_planes, min_views=min_views, restrict_shape=restrict_shape,
-        centroid=centroid, size_method=size_method, split_merged=split_merged, seed=seed)
+        centroid=centroid, size_method=size_method, split_merged=split_merged,
+        deblend=deblend, seed=seed)
     params.validate()
     grid, cam = load_grid_camera(mla, camera)
     cal = CalibrationFile.load(calibration, grid)

@@ -35,6 +35,7 @@ import math
 import numpy as np
 import pandas as pd
 from numba import njit, prange
+from scipy.ndimage import binary_dilation
 from scipy.special import ndtr
 
 from plenoptrack.segment import COLUMNS, Segmentation
@@ -46,6 +47,7 @@ _INV_SQRT_2 = 1.0 / math.sqrt(2.0)
 _MIN_BLUR_PX = 0.3
 _MAX_BLUR_PX = 3.0
 _CHUNK = 128  # regions fitted together
+_SQUARE = np.ones((3, 3), dtype=bool)
 
 
 def _unpack(p: np.ndarray, k: int):
@@ -229,9 +231,13 @@ def fit_discs(rc: np.ndarray, x: np.ndarray, w: np.ndarray, p0: np.ndarray, k: i
     if B == 0:
         return p, np.zeros(0)
     ww = np.where(np.isfinite(x), w, 0.0).astype(np.float64)
-    xx = np.where(ww > 0, x, 0.0).astype(np.float64)
-    rcc = np.ascontiguousarray(rc, dtype=np.float64)
-    npx = np.full(B, rc.shape[1], dtype=np.int64)
+    # the fitted pixels of each patch first, so that the kernel loops over them only
+    order = np.argsort(ww <= 0, axis=1, kind="stable")
+    ww = np.take_along_axis(ww, order, axis=1)
+    xx = np.where(ww > 0, np.take_along_axis(np.asarray(x, float), order, axis=1), 0.0)
+    rcc = np.ascontiguousarray(np.take_along_axis(np.asarray(rc, float), order[..., None],
+                                                  axis=1))
+    npx = (ww > 0).sum(axis=1).astype(np.int64)
     r_max = np.broadcast_to(np.asarray(r_max_px, float), (B,)).astype(np.float64)
     sse = np.zeros(B)
     _lm_kernel(rcc, xx, ww, npx, p, int(k), int(n_iter), r_max, sse)
@@ -339,8 +345,12 @@ def _patches(seg: Segmentation, units: dict, labels: np.ndarray, pad: int):
         rc[j, :n, 0] = rr.ravel()
         rc[j, :n, 1] = cc.ravel()
         vals = sig[m, r0:r1 + 1, c0:c1 + 1].ravel() - seg.level[m]
-        own = parent0[lab[m, r0:r1 + 1, c0:c1 + 1].ravel()]
-        ok = ((own == L) | (own == 0)) & np.isfinite(vals)
+        own2 = parent0[lab[m, r0:r1 + 1, c0:c1 + 1]]
+        # the unit and the background within ``pad`` px of it (the box's corners far
+        # from the unit carry no information on its discs)
+        near = binary_dilation(own2 == L, structure=_SQUARE, iterations=pad)
+        own = own2.ravel()
+        ok = ((own == L) | ((own == 0) & near.ravel())) & np.isfinite(vals)
         x[j, :n] = np.where(ok, vals, 0.0)
         w[j, :n] = ok
         rc[j, n:] = rc[j, 0]
@@ -397,7 +407,7 @@ def _centres_in_region(seg: Segmentation, units: dict, labels: np.ndarray, p: np
 
 
 def deblend_regions(seg: Segmentation, views, labels: np.ndarray, *,
-                    radii_mm: tuple[float, float] = (0.01, 2.0), max_components: int = 3,
+                    radii_mm: tuple[float, float] = (0.01, 2.0), max_components: int = 4,
                     gain: float = 0.3, noise_factor: float = 6.0,
                     min_visible: float = 0.25, pad_px: int = 2) -> pd.DataFrame:
     """Split merged regions into the particle images they are made of.
@@ -415,7 +425,8 @@ def deblend_regions(seg: Segmentation, views, labels: np.ndarray, *,
     radii_mm : (float, float)
         Accepted disc radius, object-space mm (as the segmentation's limits).
     max_components : int
-        Most discs per region (2-3).
+        Most discs per region (2 or more; each further disc is tried only where the
+        previous number was accepted and still leaves more than the noise).
     gain : float
         ``K + 1`` discs replace ``K`` when their residual sum of squares is below
         ``gain`` times that of ``K`` discs ...
@@ -453,7 +464,7 @@ def deblend_regions(seg: Segmentation, views, labels: np.ndarray, *,
     labels = labels[np.argsort(size, kind="stable")]
     parts = []
     for chunk in np.array_split(labels, max(1, math.ceil(len(labels) / _CHUNK))):
-        found = _deblend_chunk(seg, units, views, chunk, radii_mm, min(max_components, 3),
+        found = _deblend_chunk(seg, units, views, chunk, radii_mm, max_components,
                                gain, noise_factor, min_visible, pad_px)
         if found is not None:
             parts.append(found)
@@ -523,33 +534,40 @@ def _deblend_chunk(seg, units, views, labels, radii_mm, max_components, gain, no
     p2 = _piece_init(seg, units, labels, 2, p2)
     sse2 = np.full(len(i), np.inf)
     p2[j2], sse2[j2] = fit_discs(rc[j2], x[j2], w[j2], p2[j2], 2, r_max_px=r_cap)
-    ok2 = sse2 < gain * sse1
-    ok2 &= _plausible(p2, 2, _centres_in_region(seg, units, labels, p2, 2), r_lim,
-                      min_visible)
-    best_k = np.where(ok2, 2, 1)
-    best_p = {2: p2}
-    if max_components >= 3 and (ok2 & (sse2 > noise_sse)).any():
-        j3 = np.flatnonzero(ok2 & (sse2 > noise_sse))
-        # third disc where the two-disc model leaves the most signal unexplained (or the
-        # pieces of a region cut in three)
-        xh = _model(p2[j3], rc[j3], 2)
-        miss = np.where(w[j3] > 0, x[j3] - xh, -np.inf)
-        at = np.argmax(miss, axis=1)
-        pos = rc[j3, at]
-        rr = np.minimum(p2[j3, 2], p2[j3, 6])
-        p3 = np.column_stack([p2[j3, :8], pos[:, 0], pos[:, 1], rr, np.full(len(j3), 0.8),
-                              p2[j3, 8], p2[j3, 9]])
-        p3 = _piece_init(seg, units, labels[j3], 3, p3)
-        p3, sse3 = fit_discs(rc[j3], x[j3], w[j3], p3, 3, r_max_px=r_cap)
-        ok3 = sse3 < gain * sse2[j3]
-        ok3 &= _plausible(p3, 3, _centres_in_region(seg, units, labels[j3], p3, 3), r_lim,
-                          min_visible)
-        best_k[j3[ok3]] = 3
-        full3 = np.zeros((len(labels), 14))
-        full3[j3] = p3
-        best_p[3] = full3
+    # the best model so far: K discs replace it when they lower its residual by ``gain``
+    best_k = np.ones(len(i), dtype=np.int64)
+    best_sse = sse1.copy()
+    best_p = {}
+    pk, ssek, jk = p2, sse2, j2
+    for k in range(2, max_components + 1):
+        if k > 2:
+            # one more disc where the (k-1)-disc fit (accepted or not) leaves the most
+            # signal unexplained, or the pieces of a region cut in k
+            jk = np.flatnonzero((best_sse > noise_sse) & np.isfinite(ssek))
+            if not len(jk):
+                break
+            prev = pk[jk]
+            xh = _model(prev, rc[jk], k - 1)
+            miss = np.where(w[jk] > 0, x[jk] - xh, -np.inf)
+            pos = rc[jk, np.argmax(miss, axis=1)]
+            init = np.column_stack([prev[:, :4 * (k - 1)], pos[:, 0], pos[:, 1],
+                                    prev[:, 2:4 * (k - 1):4].min(axis=1),
+                                    np.full(len(jk), 0.8), prev[:, -2], prev[:, -1]])
+            init = _piece_init(seg, units, labels[jk], k, init)
+            pk = np.zeros((len(i), 4 * k + 2))
+            ssek = np.full(len(i), np.inf)
+            pk[jk], ssek[jk] = fit_discs(rc[jk], x[jk], w[jk], init, k, r_max_px=r_cap)
+        if not len(jk):
+            break
+        ok = np.zeros(len(i), dtype=bool)
+        ok[jk] = ssek[jk] < gain * best_sse[jk]
+        ok[jk] &= _plausible(pk[jk], k, _centres_in_region(seg, units, labels[jk], pk[jk], k),
+                             r_lim, min_visible)
+        best_k[ok] = k
+        best_sse[ok] = ssek[ok]
+        best_p[k] = pk
     rows = []
-    for k in (2, 3):
+    for k in range(2, max_components + 1):
         sel = np.flatnonzero(best_k == k)
         if not len(sel):
             continue

@@ -631,8 +631,9 @@ def _drop_inconsistent(st: _State, ctx: _Context, factor: float = 4.0,
     The rejection of Table 14 is relative to a particle's own residual scale, so a set of
     images that are uniformly inconsistent (pieces of different particles combined) is
     not caught by it. On the dense simulated fields of ``benchmarks/bench_locate.py`` the
-    RMS of true particles is at most 3.0 times the median, that of such mixtures 4.3-15
-    times. Returns the number dissolved."""
+    RMS of true particles is at most 3.1 times the median, that of such mixtures 4-15
+    times (with binarised centroids the median is larger, and a mixture may pass).
+    Returns the number dissolved."""
     if st.tri is None:
         return 0
     live = np.flatnonzero((st.members >= 0).any(axis=1) & np.isfinite(st.tri.rms))
