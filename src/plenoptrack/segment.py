@@ -50,7 +50,6 @@ coordinates (``docs/conventions.md``).
 from __future__ import annotations
 
 import math
-import warnings
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -99,7 +98,8 @@ class Segmentation:
         The flattened view signal, particles positive (NaN outside the microlens array).
     props : dict of ndarray
         :func:`region_moments` of every label (index ``k`` is label ``k + 1``), accepted
-        or not.
+        or not, and ``parent``: the label of the connected region a label was cut from
+        by the splitting of merged regions (itself when not cut).
     level, noise : ndarray, shape (n_views,)
         Background level (median) and robust noise (1.4826 MAD) of ``signal`` per view.
     thresholds : ndarray, shape (n_views,)
@@ -132,32 +132,48 @@ def _flatten_kernel(img, window, out):  # pragma: no cover - numba
     placement of ``scipy.ndimage.uniform_filter``), clipped to the view."""
     n_v, n_r, n_c = img.shape
     h0 = window // 2
-    for m in prange(n_v):
-        s = np.zeros((n_r + 1, n_c + 1))
-        k = np.zeros((n_r + 1, n_c + 1))
-        for r in range(n_r):
-            rs = 0.0
-            rk = 0.0
-            for c in range(n_c):
-                x = img[m, r, c]
-                if x == x:
-                    rs += x
-                    rk += 1.0
-                s[r + 1, c + 1] = s[r, c + 1] + rs
-                k[r + 1, c + 1] = k[r, c + 1] + rk
-        for r in range(n_r):
-            r0 = max(r - h0, 0)
-            r1 = min(r - h0 + window, n_r)
-            for c in range(n_c):
-                x = img[m, r, c]
-                if x != x:
-                    out[m, r, c] = np.nan
-                    continue
-                c0 = max(c - h0, 0)
-                c1 = min(c - h0 + window, n_c)
-                cnt = k[r1, c1] - k[r0, c1] - k[r1, c0] + k[r0, c0]
-                tot = s[r1, c1] - s[r0, c1] - s[r1, c0] + s[r0, c0]
-                out[m, r, c] = x - tot / cnt
+    # the tables are allocated once per group of views (views m, m + n_grp, ...), not
+    # per view: fresh pages for two 5 MB tables per view cost as much as filling them
+    n_grp = min(n_v, 8)
+    for grp in prange(n_grp):
+        s = np.empty((n_r + 1, n_c + 1))
+        k = np.empty((n_r + 1, n_c + 1), dtype=np.int32)  # counts: exact in either type
+        s[0, :] = 0.0
+        k[0, :] = 0
+        s[:, 0] = 0.0
+        k[:, 0] = 0
+        for m in range(grp, n_v, n_grp):
+            _flatten_view(img, m, window, h0, s, k, out)
+
+
+@njit(cache=True)
+def _flatten_view(img, m, window, h0, s, k, out):  # pragma: no cover - numba
+    """View ``m`` of :func:`_flatten_kernel` with the summed-area tables ``s`` (values)
+    and ``k`` (valid counts), whose first row and column are zero."""
+    n_v, n_r, n_c = img.shape
+    for r in range(n_r):
+        rs = 0.0
+        rk = 0
+        for c in range(n_c):
+            x = img[m, r, c]
+            if x == x:
+                rs += x
+                rk += 1
+            s[r + 1, c + 1] = s[r, c + 1] + rs
+            k[r + 1, c + 1] = k[r, c + 1] + rk
+    for r in range(n_r):
+        r0 = max(r - h0, 0)
+        r1 = min(r - h0 + window, n_r)
+        for c in range(n_c):
+            x = img[m, r, c]
+            if x != x:
+                out[m, r, c] = np.nan
+                continue
+            c0 = max(c - h0, 0)
+            c1 = min(c - h0 + window, n_c)
+            cnt = k[r1, c1] - k[r0, c1] - k[r1, c0] + k[r0, c0]
+            tot = s[r1, c1] - s[r0, c1] - s[r1, c0] + s[r0, c0]
+            out[m, r, c] = x - tot / np.float64(cnt)
 
 
 @njit(parallel=True, cache=True)
@@ -414,8 +430,7 @@ def _split_kernel(lab, idx, view, bbox, h, min_piece, piece, count):  # pragma: 
         hr = r1 - r0 + 1
         wc = c1 - c0 + 1
         npx = hr * wc
-        # pixels of the region (window coordinates) and the background of the window
-        # grown by one pixel (the outside of the window counts as background)
+        # pixels of the region (window coordinates)
         fg = np.empty(npx, dtype=np.int64)
         nf = 0
         for r in range(hr):
@@ -424,24 +439,45 @@ def _split_kernel(lab, idx, view, bbox, h, min_piece, piece, count):  # pragma: 
                     fg[nf] = r * wc + c
                     nf += 1
         fg = fg[:nf]
-        bg = np.empty((hr + 2) * (wc + 2), dtype=np.int64)
-        nb = 0
-        for r in range(-1, hr + 1):
-            for c in range(-1, wc + 1):
-                if r < 0 or c < 0 or r >= hr or c >= wc or lab[m, r0 + r, c0 + c] != L:
-                    bg[nb] = (r + 1) * (wc + 2) + (c + 1)
-                    nb += 1
+        # exact Euclidean distance to the nearest background pixel (the window's outside
+        # counts as background): per column the distance to the nearest background row
+        # (rows -1 and hr are background), then the minimum over the columns of
+        # dc^2 + dr^2, searched outwards from the pixel's column (columns -1 and wc are
+        # background throughout)
+        gcol = np.empty(npx, dtype=np.int64)
+        for c in range(wc):
+            last = -1
+            for r in range(hr):
+                if lab[m, r0 + r, c0 + c] != L:
+                    last = r
+                    gcol[r * wc + c] = 0
+                else:
+                    gcol[r * wc + c] = r - last
+            nxt = hr
+            for r in range(hr - 1, -1, -1):
+                if lab[m, r0 + r, c0 + c] != L:
+                    nxt = r
+                elif nxt - r < gcol[r * wc + c]:
+                    gcol[r * wc + c] = nxt - r
         dist = np.full(npx, -1.0)
         for k in range(nf):
             r = fg[k] // wc
             c = fg[k] % wc
-            best = 1e30
-            for j in range(nb):
-                dr = bg[j] // (wc + 2) - 1 - r
-                dc = bg[j] % (wc + 2) - 1 - c
-                d2 = dr * dr + dc * dc
-                if d2 < best:
-                    best = d2
+            best = min((c + 1) * (c + 1), (wc - c) * (wc - c))
+            for cc in range(c, wc):
+                dc2 = (cc - c) * (cc - c)
+                if dc2 >= best:
+                    break
+                g = gcol[r * wc + cc]
+                if dc2 + g * g < best:
+                    best = dc2 + g * g
+            for cc in range(c - 1, -1, -1):
+                dc2 = (c - cc) * (c - cc)
+                if dc2 >= best:
+                    break
+                g = gcol[r * wc + cc]
+                if dc2 + g * g < best:
+                    best = dc2 + g * g
             dist[fg[k]] = math.sqrt(best)
         order = np.argsort(-dist[fg], kind="mergesort")
         parent = np.full(npx, -1, dtype=np.int64)
@@ -611,15 +647,42 @@ def _otsu_per_view(sig: np.ndarray) -> np.ndarray:
     return out
 
 
+@njit(parallel=True, cache=True)
+def _level_kernel(sig, stride, med, mad):  # pragma: no cover - numba
+    """Per view: median and median absolute deviation of the finite values of
+    ``sig[m, ::stride, ::stride]`` (NaN when there are none), as float32 arithmetic
+    gives them (``np.nanmedian`` of the float32 values): the middle pair's mean and the
+    deviations are exact in float64 and rounded once to float32."""
+    n_v, n_r, n_c = sig.shape
+    for m in prange(n_v):
+        buf = np.empty(((n_r + stride - 1) // stride) * ((n_c + stride - 1) // stride))
+        nb = 0
+        for r in range(0, n_r, stride):
+            for c in range(0, n_c, stride):
+                x = sig[m, r, c]
+                if x == x:
+                    buf[nb] = x
+                    nb += 1
+        if nb == 0:
+            med[m] = np.nan
+            mad[m] = np.nan
+            continue
+        vals = buf[:nb]
+        md = np.float32(np.median(vals))
+        for i in range(nb):
+            buf[i] = np.float32(abs(vals[i] - md))
+        med[m] = md
+        mad[m] = np.float32(np.median(buf[:nb]))
+
+
 def _robust_level(sig: np.ndarray, stride: int = 3) -> tuple[np.ndarray, np.ndarray]:
     """Per-view background level (median) and noise (1.4826 MAD) of the flattened signal
     from a strided subsample of the pixels (NaN ignored)."""
-    sub = sig[:, ::stride, ::stride].reshape(sig.shape[0], -1)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RuntimeWarning)
-        med = np.nanmedian(sub, axis=1)
-        mad = np.nanmedian(np.abs(sub - med[:, None]), axis=1)
-    return med.astype(np.float64), 1.4826 * mad.astype(np.float64)
+    s = np.ascontiguousarray(sig, dtype=np.float32)
+    med = np.empty(s.shape[0])
+    mad = np.empty(s.shape[0])
+    _level_kernel(s, int(stride), med, mad)
+    return med, 1.4826 * mad
 
 
 def region_moments(lab: np.ndarray, n: int | None = None,
@@ -693,7 +756,8 @@ def _split_merged(lab: np.ndarray, n: int, props: dict, sig: np.ndarray,
     Only regions whose normalised polar moment ``2 pi (mu_rr + mu_cc + 1/6) / area``
     (the 1/6 px^2: the pixels' own second moment) exceeds :data:`_SPLIT_POLAR` are
     examined. Pieces 2.. of a split region get new labels ``n + 1, ...``; the moments
-    are recomputed. Returns ``(lab, n, props)`` (``lab`` modified in place)."""
+    are recomputed, with ``parent``: the label of the region each label was cut from
+    (itself if not cut). Returns ``(lab, n, props)`` (``lab`` modified in place)."""
     area = props["area_px"].astype(np.float64)
     polar = 2.0 * np.pi * (props["mu_rr"] + props["mu_cc"] + 1.0 / 6.0) / np.maximum(area, 1)
     cand = np.flatnonzero((polar > _SPLIT_POLAR) & (area >= 3 * min_area_px))
@@ -710,8 +774,12 @@ def _split_merged(lab: np.ndarray, n: int, props: dict, sig: np.ndarray,
     first = n + np.concatenate([[0], np.cumsum(count[split] - 1)[:-1]])
     _relabel_pieces(lab, piece, idx.astype(np.int64), props["view"], props["bbox"],
                     first.astype(np.int64))
-    n = int(n + (count[split] - 1).sum())
-    return lab, n, region_moments(lab, n, sig)
+    n_new = int(n + (count[split] - 1).sum())
+    parent = np.arange(1, n_new + 1, dtype=np.int64)
+    parent[n:] = np.repeat(idx + 1, count[split] - 1)
+    props = region_moments(lab, n_new, sig)
+    props["parent"] = parent
+    return lab, n_new, props
 
 
 
@@ -861,6 +929,7 @@ def segment_views(
     props = region_moments(lab, n, sig)
     if split_merged:
         lab, n, props = _split_merged(lab, n, props, sig, min_area_px)
+    props.setdefault("parent", np.arange(1, n + 1, dtype=np.int64))
     seg.props = props
     radius = np.sqrt(props["area_px"] / np.pi) * mm_per_px
     cand = np.flatnonzero((props["area_px"] >= min_area_px)

@@ -69,6 +69,12 @@ class DLFC(PolynomialModel, LightFieldModel):
         xyz = np.atleast_2d(np.asarray(xyz, dtype=float))
         uv = np.atleast_2d(np.asarray(uv, dtype=float))
         n = max(len(xyz), len(uv))
+        if n >= 2048:  # many points through few views: reduce the polynomial per view
+            out = self.poly._eval_fixed_tail(np.broadcast_to(xyz, (n, 3)),
+                                             np.broadcast_to(uv, (n, 2)), 0,
+                                             max_groups=n // 8)
+            if out is not None:
+                return out[0]
         x = np.column_stack([np.broadcast_to(xyz, (n, 3)), np.broadcast_to(uv, (n, 2))])
         return self.poly(x)
 

@@ -74,7 +74,7 @@ def _row_powers(q_row, order):  # pragma: no cover - numba
 
 
 @njit(cache=True, parallel=True)
-def _eval_jac(q, group, red, exps, inv_scale, n_jac):  # pragma: no cover - numba
+def _eval_jac_generic(q, group, red, exps, inv_scale, n_jac):  # pragma: no cover - numba
     """Values (N, n_out) and derivatives d out / d in[:n_jac] (N, n_out, n_jac) of
     polynomials on normalised inputs ``q`` (N, n_in): row r uses the coefficients
     ``red[group[r]]`` (n_terms, n_out) on the monomials ``exps`` (n_terms, n_in);
@@ -106,6 +106,135 @@ def _eval_jac(q, group, red, exps, inv_scale, n_jac):  # pragma: no cover - numb
                 for o in range(n_out):
                     jac[r, o, c] += dm * red[g, k, o]
     return val, jac
+
+
+def _chain_tables(exps: np.ndarray) -> tuple[np.ndarray, ...] | None:
+    """Evaluation tables of an exponent table (n_terms, n_in) that holds, with every
+    monomial, all its divisors (the full tables of :func:`exponents`), constant first:
+    ``parent[k], var[k]`` with monomial ``k`` = monomial ``parent[k]`` x input ``var[k]``
+    (``parent[k] < k``), and ``didx[k, c], dmul[k, c]``: d monomial k / d input c =
+    ``dmul`` x monomial ``didx`` (``didx = -1`` where it is zero). None when the table
+    is not of that form."""
+    key = (exps.shape, exps.tobytes())
+    hit = _CHAIN_CACHE.get(key)
+    if hit is not None or key in _CHAIN_CACHE:
+        return hit
+    n_terms, n_in = exps.shape
+    lookup = {tuple(e): j for j, e in enumerate(exps.tolist())}
+    parent = np.zeros(n_terms, dtype=np.int64)
+    var = np.zeros(n_terms, dtype=np.int64)
+    didx = np.full((n_terms, n_in), -1, dtype=np.int64)
+    dmul = np.zeros((n_terms, n_in))
+    out: tuple[np.ndarray, ...] | None = (parent, var, didx, dmul)
+    if n_terms == 0 or exps[0].any():
+        out = None
+    else:
+        for k, e in enumerate(exps.tolist()):
+            for c in range(n_in):
+                if e[c] == 0:
+                    continue
+                d = list(e)
+                d[c] -= 1
+                j = lookup.get(tuple(d))
+                if j is None or j >= k:
+                    out = None
+                    break
+                didx[k, c] = j
+                dmul[k, c] = e[c]
+                parent[k], var[k] = j, c  # the last input with a nonzero exponent
+            if out is None:
+                break
+    if len(_CHAIN_CACHE) > 32:
+        _CHAIN_CACHE.clear()
+    _CHAIN_CACHE[key] = out
+    return out
+
+
+_CHAIN_CACHE: dict = {}
+
+
+@njit(cache=True)
+def _chain_coef(red, didx, dmul, inv_scale, n_jac):  # pragma: no cover - numba
+    """Coefficients on the monomials of the values and derivatives together,
+    ``(n_groups, n_terms, n_out * (1 + n_jac))``: entry ``o * (1 + n_jac)`` is
+    ``red[g, k, o]`` (output o), entry ``o * (1 + n_jac) + 1 + c`` the coefficient of
+    monomial k in d out_o / d in_c (physical units: times ``inv_scale[c]``)."""
+    n_g, n_terms, n_out = red.shape
+    nt = 1 + n_jac
+    out = np.zeros((n_g, n_terms, n_out * nt))
+    for g in range(n_g):
+        for k in range(n_terms):
+            for o in range(n_out):
+                out[g, k, o * nt] = red[g, k, o]
+                for c in range(n_jac):
+                    j = didx[k, c]
+                    if j >= 0:
+                        out[g, j, o * nt + 1 + c] += dmul[k, c] * red[g, k, o] * inv_scale[c]
+    return out
+
+
+@njit(cache=True)
+def _chain_rows(q, group, coef, parent, var, mono, out, r0, r1):  # pragma: no cover
+    """Rows ``r0 .. r1 - 1`` of :func:`_eval_chain_parallel` (``mono``: scratch of
+    length n_terms)."""
+    n_terms = parent.shape[0]
+    nt = coef.shape[2]
+    for r in range(r0, r1):
+        g = group[r]
+        mono[0] = 1.0
+        for k in range(1, n_terms):
+            mono[k] = mono[parent[k]] * q[r, var[k]]
+        for k in range(n_terms):
+            m = mono[k]
+            for t in range(nt):
+                out[r, t] += m * coef[g, k, t]
+
+
+@njit(cache=True, parallel=True)
+def _eval_chain_parallel(q, group, coef, parent, var):  # pragma: no cover - numba
+    """``out[r, t] = sum_k monomial_k(q[r]) coef[group[r], k, t]`` with the tables of
+    :func:`_chain_tables` (each monomial one product of an earlier one), rows in
+    blocks of 256 over the threads."""
+    n = q.shape[0]
+    out = np.zeros((n, coef.shape[2]))
+    n_blk = (n + 255) // 256
+    for b in prange(n_blk):
+        mono = np.empty(parent.shape[0])
+        _chain_rows(q, group, coef, parent, var, mono, out, b * 256, min(n, b * 256 + 256))
+    return out
+
+
+@njit(cache=True)
+def _eval_chain_serial(q, group, coef, parent, var):  # pragma: no cover - numba
+    """:func:`_eval_chain_parallel` in the calling thread (small batches: the many
+    Levenberg-Marquardt steps on a few points, where starting the threads costs more
+    than the work and, on a loaded machine, waits for a descheduled worker)."""
+    n = q.shape[0]
+    out = np.zeros((n, coef.shape[2]))
+    _chain_rows(q, group, coef, parent, var, np.empty(parent.shape[0]), out, 0, n)
+    return out
+
+
+#: Rows from which :func:`_eval_jac` evaluates in parallel threads.
+_PARALLEL_ROWS = 16384
+
+
+def _eval_jac(q, group, red, exps, inv_scale, n_jac):
+    """Values (N, n_out) and derivatives d out / d in[:n_jac] (N, n_out, n_jac) of
+    polynomials on normalised inputs ``q`` (N, n_in): row r uses the coefficients
+    ``red[group[r]]`` (n_terms, n_out) on the monomials ``exps`` (n_terms, n_in);
+    ``inv_scale`` converts the derivatives back to physical input units. One polynomial
+    for all rows: ``group = 0``, ``red = coef[None]``."""
+    tab = _chain_tables(exps)
+    if tab is None:
+        return _eval_jac_generic(q, group, red, exps, inv_scale, n_jac)
+    parent, var, didx, dmul = tab
+    n_jac = int(n_jac)
+    coef = _chain_coef(np.ascontiguousarray(red, dtype=np.float64), didx, dmul,
+                       np.ascontiguousarray(inv_scale, dtype=np.float64), n_jac)
+    run = _eval_chain_parallel if len(q) >= _PARALLEL_ROWS else _eval_chain_serial
+    out = run(q, group, coef, parent, var).reshape(len(q), red.shape[2], 1 + n_jac)
+    return np.ascontiguousarray(out[:, :, 0]), np.ascontiguousarray(out[:, :, 1:])
 
 
 @njit(cache=True, parallel=True)
@@ -191,6 +320,15 @@ class Polynomial:
         the head-input derivatives (N, n_out, n_head). Same result as :meth:`evaluate`
         with ``jacobian=n_head``, several times faster for 5-input DLFC polynomials."""
         head = np.atleast_2d(np.asarray(head, dtype=float))
+        return self._eval_fixed_tail(head, tail, head.shape[1])
+
+    def _eval_fixed_tail(self, head: np.ndarray, tail: np.ndarray, n_jac: int,
+                         max_groups: int | None = None
+                         ) -> tuple[np.ndarray, np.ndarray] | None:
+        """:meth:`evaluate_fixed_tail` with derivatives for the first ``n_jac`` head
+        inputs only (0: values only). With ``max_groups``: None when the tails take more
+        distinct values than that (the reduction would not pay)."""
+        head = np.atleast_2d(np.asarray(head, dtype=float))
         tail = np.atleast_2d(np.asarray(tail, dtype=float))
         nh = head.shape[1]
         if tail.shape[1] == 2:  # hash-based grouping (np.unique(axis=0) sorts: 30x slower)
@@ -200,10 +338,13 @@ class Polynomial:
             uniq = np.column_stack([keys.real, keys.imag])
         else:
             uniq, inv = np.unique(tail, axis=0, return_inverse=True)
+        if max_groups is not None and len(uniq) > max_groups:
+            return None
         red, red_exps = self._reduced(np.ascontiguousarray(uniq), nh)
         qh = np.ascontiguousarray((head - self.in_centre[:nh]) / self.in_scale[:nh])
         return _eval_jac(qh, np.ascontiguousarray(inv.ravel(), dtype=np.int64),
-                         np.ascontiguousarray(red), red_exps, 1.0 / self.in_scale[:nh], nh)
+                         np.ascontiguousarray(red), red_exps, 1.0 / self.in_scale[:nh],
+                         int(n_jac))
 
     def _reduced(self, tails: np.ndarray, nh: int) -> tuple[np.ndarray, np.ndarray]:
         """Coefficients (U, n_red, n_out) of the polynomial in the first ``nh`` inputs for

@@ -313,6 +313,90 @@ def check_camera_matches(grid: MicrolensGrid, camera: Camera | None,
             f"{grid.image_shape[1]}x{grid.image_shape[0]} px images", source)
 
 
+@dataclass
+class WhiteField:
+    """A white (background) image decoded once for many frames (:func:`decode_white`).
+
+    Attributes
+    ----------
+    samples : ndarray of float32, shape (n_views, n_lenses)
+        The white image sampled as :func:`decode` samples a frame.
+    bad : ndarray of bool, shape (n_views, n_lenses)
+        Samples below ``white_threshold`` times ``reference`` (or NaN): invalid.
+    reference : float
+        The white level: median of the central view's white samples.
+    offsets_px : ndarray, shape (n_views, 2)
+        View offsets it was sampled at.
+    fingerprint : str
+        The grid's lattice fingerprint (a frame decoded with another grid is refused).
+    white_threshold : float
+    path : str or None
+        Source file, for provenance and messages.
+    """
+
+    samples: np.ndarray
+    bad: np.ndarray
+    reference: float
+    offsets_px: np.ndarray
+    fingerprint: str
+    white_threshold: float
+    path: str | None = None
+
+
+def decode_white(white: np.ndarray | str | os.PathLike, grid: MicrolensGrid, *,
+                 offsets_px: np.ndarray | None = None,
+                 samples1d: int = DEFAULT_SAMPLES1D,
+                 white_threshold: float = DEFAULT_WHITE_THRESHOLD,
+                 white_path: str | os.PathLike | None = None) -> WhiteField:
+    """Decode a white (background) image once, for :func:`decode` ``white=`` of a
+    sequence of frames (a real experiment has one background for thousands of frames).
+
+    Parameters as :func:`decode`; ``decode(raw, grid, white=decode_white(w, grid))``
+    gives the same light field as ``decode(raw, grid, white=w)``.
+
+    Raises
+    ------
+    PlenoptrackError
+        If the image does not have the grid's shape or is dark at the micro-image
+        centres, or an option value is impossible.
+    """
+    if not (0.0 <= white_threshold < 1.0):
+        raise PlenoptrackError(f"white threshold must be in [0, 1), got {white_threshold}")
+    offs = _checked_offsets(grid, offsets_px, samples1d)
+    white_arr, wp = _as_image(white, "white image")
+    white_path = white_path if white_path is not None else wp
+    grid.check_image(white_arr, white_path)
+    centres = grid.centres_px
+    wsamp = sample_image(white_arr, centres, offs)
+    ref_s = sample_image(white_arr, centres, np.zeros((1, 2)))[0]
+    ref_s = ref_s[np.isfinite(ref_s)]
+    ref = float(np.median(ref_s)) if len(ref_s) else 0.0
+    if not (math.isfinite(ref) and ref > 0):
+        raise PlenoptrackError("white image is dark at the micro-image centres; is it a "
+                               "white image taken with this microlens grid?", white_path)
+    bad = ~(wsamp >= white_threshold * ref)  # also catches NaN
+    return WhiteField(samples=wsamp, bad=bad, reference=ref, offsets_px=offs.copy(),
+                      fingerprint=grid.fingerprint(), white_threshold=float(white_threshold),
+                      path=None if white_path is None else str(white_path))
+
+
+def _checked_offsets(grid: MicrolensGrid, offsets_px: np.ndarray | None,
+                     samples1d: int) -> np.ndarray:
+    """The view offsets of :func:`decode`, checked against the grid's cells."""
+    offs = (view_offsets(samples1d) if offsets_px is None
+            else np.asarray(offsets_px, dtype=float).reshape(-1, 2))
+    if len(offs) == 0 or not np.isfinite(offs).all():
+        raise PlenoptrackError("view offsets must be a non-empty array of finite numbers")
+    reach = float(np.hypot(offs[:, 0], offs[:, 1]).max())
+    if reach > grid.radius_px + 0.5:
+        raise PlenoptrackError(
+            f"views reach {reach:.2f} px from the micro-image centres but a micro-image cell "
+            f"has a radius of {grid.radius_px:.2f} px: those samples would come from the "
+            f"neighbouring lenses (use a smaller samples1d / offsets)"
+        )
+    return offs
+
+
 def decode(
     raw: np.ndarray | str | os.PathLike,
     grid: MicrolensGrid,
@@ -341,8 +425,9 @@ def decode(
         integer offsets of :func:`view_offsets` (``samples1d``).
     samples1d : int
         Aperture diameter in pixels for the default views (default 11 -> 97 views).
-    white : ndarray (H, W) or path, optional
-        White image taken with the same optics. It is decoded the same way and the raw
+    white : ndarray (H, W), path or WhiteField, optional
+        White image taken with the same optics (or the same decoded once by
+        :func:`decode_white`, for a sequence of frames). It is decoded the same way and the raw
         samples are divided by it (devignetting, lens-to-lens gain); samples where the
         white is below ``white_threshold`` times its reference level (the median of
         the central view's white samples) are set to NaN, never divided by ~0.
@@ -373,17 +458,7 @@ def decode(
     check_camera_matches(grid, camera)
     if not (0.0 <= white_threshold < 1.0):
         raise PlenoptrackError(f"white threshold must be in [0, 1), got {white_threshold}")
-    offs = (view_offsets(samples1d) if offsets_px is None
-            else np.asarray(offsets_px, dtype=float).reshape(-1, 2))
-    if len(offs) == 0 or not np.isfinite(offs).all():
-        raise PlenoptrackError("view offsets must be a non-empty array of finite numbers")
-    reach = float(np.hypot(offs[:, 0], offs[:, 1]).max())
-    if reach > grid.radius_px + 0.5:
-        raise PlenoptrackError(
-            f"views reach {reach:.2f} px from the micro-image centres but a micro-image cell "
-            f"has a radius of {grid.radius_px:.2f} px: those samples would come from the "
-            f"neighbouring lenses (use a smaller samples1d / offsets)"
-        )
+    offs = _checked_offsets(grid, offsets_px, samples1d)
     img = raw_arr
     meta: dict[str, Any] = {"raw": None if raw_path is None else str(raw_path)}
     if dark is not None:
@@ -396,23 +471,25 @@ def decode(
     samples = sample_image(img, centres, offs)
     normalised = False
     if white is not None:
-        white_arr, wp = _as_image(white, "white image")
-        white_path = white_path if white_path is not None else wp
-        grid.check_image(white_arr, white_path)
-        wsamp = sample_image(white_arr, centres, offs)
-        ref_s = sample_image(white_arr, centres, np.zeros((1, 2)))[0]
-        ref_s = ref_s[np.isfinite(ref_s)]
-        ref = float(np.median(ref_s)) if len(ref_s) else 0.0
-        if not (math.isfinite(ref) and ref > 0):
-            raise PlenoptrackError("white image is dark at the micro-image centres; is it a "
-                                   "white image taken with this microlens grid?", white_path)
-        bad = ~(wsamp >= white_threshold * ref)  # also catches NaN
+        if isinstance(white, WhiteField):
+            wf = white
+            if (wf.fingerprint != grid.fingerprint() or wf.offsets_px.shape != offs.shape
+                    or not np.array_equal(wf.offsets_px, offs)
+                    or wf.white_threshold != float(white_threshold)):
+                raise PlenoptrackError("the decoded white image was made with another grid, "
+                                       "other view offsets or another white threshold",
+                                       white_path if white_path is not None else wf.path)
+            white_path = white_path if white_path is not None else wf.path
+        else:
+            wf = decode_white(white, grid, offsets_px=offs, white_threshold=white_threshold,
+                              white_path=white_path)
+            white_path = wf.path
         with np.errstate(divide="ignore", invalid="ignore"):
-            np.divide(samples, wsamp, out=samples)
-        samples[bad] = np.nan
+            np.divide(samples, wf.samples, out=samples)
+        samples[wf.bad] = np.nan
         normalised = True
         meta.update(white=None if white_path is None else str(white_path),
-                    white_reference=ref, white_threshold=white_threshold)
+                    white_reference=wf.reference, white_threshold=white_threshold)
     return LightField(samples=samples, offsets_px=offs, grid=grid,
                       camera=camera if camera is not None else grid.camera,
                       normalised=normalised, meta=meta)

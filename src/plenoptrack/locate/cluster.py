@@ -78,7 +78,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pandas as pd
-from numba import njit, prange
+from numba import njit
 
 from plenoptrack.errors import PlenoptrackError
 
@@ -184,13 +184,13 @@ def size_thresholds(alphas: np.ndarray, aperture_mm: float, factor: float = 1.2)
     return out
 
 
-@njit(parallel=True, cache=True)
+@njit(cache=True)
 def _cluster_sizes(x, y, order, starts):  # pragma: no cover - numba
     """Largest pairwise distance within each cluster; members of cluster ``j`` are
     ``order[starts[j]:starts[j + 1]]``."""
     nk = len(starts) - 1
     out = np.zeros(nk)
-    for j in prange(nk):
+    for j in range(nk):
         a, b = starts[j], starts[j + 1]
         best = 0.0
         for p in range(a, b):
@@ -204,7 +204,7 @@ def _cluster_sizes(x, y, order, starts):  # pragma: no cover - numba
     return out
 
 
-@njit(parallel=True, cache=True)
+@njit(cache=True)
 def _trim_clusters(x, y, order, starts, limit, max_trim):  # pragma: no cover - numba
     """Largest core of each cluster smaller than ``limit``, trimming at most ``max_trim``
     (a fraction) of its members, farthest from the cluster median first.
@@ -216,7 +216,7 @@ def _trim_clusters(x, y, order, starts, limit, max_trim):  # pragma: no cover - 
     keep = np.zeros(nk, dtype=np.int64)
     full = np.zeros(nk)
     lim2 = limit * limit
-    for j in prange(nk):
+    for j in range(nk):
         a, b = starts[j], starts[j + 1]
         m = b - a
         if m == 0:
@@ -251,11 +251,83 @@ def _group(labels: np.ndarray, k: int):
     return order.astype(np.int64), starts
 
 
+def _kmeanspp_seeds(X: np.ndarray, k: int, seed: int) -> np.ndarray:
+    """Indices into ``X`` of scikit-learn's k-means++ seeds for ``KMeans(n_clusters=k,
+    random_state=seed)`` (unit weights), ``X`` (n, d) centred as its ``fit`` centres
+    the data.
+
+    The steps of its ``_kmeans_plusplus`` with the same draws from ``RandomState(seed)``
+    and the same array operations (the same BLAS products: candidates of equal potential,
+    e.g. the two points of a pair, are told apart by their rounding), without its
+    per-centre input checks, which cost more than the arithmetic for the small tiles
+    here."""
+    xx = np.einsum("ij,ij->i", X, X)  # sklearn row_norms(X, squared=True)
+    n = len(X)
+    sw = np.ones(n)
+    trials = 2 + int(np.log(k))
+    rs = np.random.RandomState(seed)
+    first = rs.choice(n, p=sw / sw.sum())
+    idx = np.empty(k, dtype=np.int64)
+    idx[0] = first
+    c0 = X[first, np.newaxis]
+    closest = -2 * (c0 @ X.T)
+    closest += np.einsum("ij,ij->i", c0, c0)[:, None]
+    closest += xx[None, :]
+    np.maximum(closest, 0, out=closest)
+    pot = closest @ sw
+    sw_col = sw.reshape(-1, 1)
+    last = closest.size - 1
+    for c in range(1, k):
+        rand_vals = rs.uniform(size=trials) * pot
+        cand = np.searchsorted(np.cumsum(sw * closest), rand_vals)
+        np.minimum(cand, last, out=cand)
+        xc = X[cand]
+        dist = -2 * (xc @ X.T)
+        dist += np.einsum("ij,ij->i", xc, xc)[:, None]
+        dist += xx[None, :]
+        np.maximum(dist, 0, out=dist)
+        np.minimum(closest, dist, out=dist)
+        cpot = dist @ sw_col
+        best = cpot.argmin()
+        pot = cpot[best]
+        closest = dist[best]
+        idx[c] = cand[best]
+    return idx
+
+
+def _sklearn_lloyd():
+    """scikit-learn's single Lloyd run without its thread-limiting decorator (the caller
+    limits the threads once for all runs), or None when this scikit-learn lacks it."""
+    try:
+        from sklearn.cluster._kmeans import _kmeans_single_lloyd
+    except ImportError:  # pragma: no cover - other scikit-learn versions
+        return None
+    return getattr(_kmeans_single_lloyd, "__wrapped__", _kmeans_single_lloyd)
+
+
 def _kmeans(P: np.ndarray, k: int, seed: int, n_init: int, max_iter: int) -> np.ndarray:
+    """Labels of ``KMeans(n_clusters=k, init="k-means++", n_init=n_init,
+    random_state=seed, max_iter=max_iter, algorithm="lloyd").fit_predict(P)``.
+
+    For ``n_init = 1`` the same computation is done here step by step as its ``fit`` does
+    it (centring, tolerance, the k-means++ seeding of :func:`_kmeanspp_seeds`, one
+    single-threaded Lloyd run), without the per-call validation, which for the hundreds
+    of small runs of a frame cost more than the clustering."""
     if k >= len(P):
         return np.arange(len(P), dtype=np.int64)
     if k <= 1:
         return np.zeros(len(P), dtype=np.int64)
+    lloyd = _sklearn_lloyd() if n_init == 1 else None
+    if lloyd is not None:
+        X = np.array(P, dtype=np.float64, order="C")
+        tol = float(np.mean(np.var(X, axis=0)) * 1e-4)  # sklearn _tolerance(X, 1e-4)
+        X -= X.mean(axis=0)
+        centres = X[_kmeanspp_seeds(X, k, seed)]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            labels = lloyd(X, np.ones(len(X)), centres, max_iter=max_iter, verbose=False,
+                           tol=tol, n_threads=1)[0]
+        return np.asarray(labels, dtype=np.int64)
     from sklearn.cluster import KMeans
 
     km = KMeans(n_clusters=k, init="k-means++", n_init=n_init, random_state=seed,
@@ -266,12 +338,12 @@ def _kmeans(P: np.ndarray, k: int, seed: int, n_init: int, max_iter: int) -> np.
 
 
 def _one_openmp_thread():
-    """A context limiting OpenMP (scikit-learn's k-means) to one thread: the runs here are
-    small (a tile), and on a loaded 2-core machine OpenMP's spinning barriers made a
-    3 ms run take up to 0.8 s."""
+    """A context limiting OpenMP (scikit-learn's k-means) and BLAS to one thread: the runs
+    here are small (a tile), and on a loaded 2-core machine OpenMP's spinning barriers
+    made a 3 ms run take up to 0.8 s."""
     from threadpoolctl import threadpool_limits
 
-    return threadpool_limits(limits=1, user_api="openmp")
+    return threadpool_limits(limits=1)
 
 
 def _tiles(P: np.ndarray, k: int, tile_particles: int, margin: float):

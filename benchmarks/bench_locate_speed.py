@@ -1,0 +1,117 @@
+"""Speed of ``locate`` on the seed's 29 MP sensor with 500 particles (issue 4 item 10).
+
+The rig of ``bench_locate.py`` part 2 (6600 x 4400 px, k1 = 0.05, tilt (3, -2) deg, DLFC;
+calibrated once by that script and cached under ``/tmp/plenoptrack_bench_locate/rig6600``)
+and one frame of 500 backlit spheres rendered once at 4 rays per pixel and cached as a
+TIFF next to it. For both centroid modes ``locate`` is called once to load the numba
+caches, then ``--reps`` times; printed: seconds per frame (each call and the fastest),
+per stage (``decode + views`` is the time outside ``locate_views``: decoding the frame and
+the background, and the resampling to views) and the particle count.
+
+A second figure, ``background decoded once``, times the per-frame work of a sequence
+that shares one background: the background is decoded once beforehand with
+:func:`plenoptrack.lightfield.decode.decode_white` (not timed), then every frame is
+decoded against it and located (``decode`` + ``perspective_views`` + ``locate_views``,
+timed). Both paths give the same particles.
+
+The machine is shared: run it on a quiet machine and read the fastest call.
+
+Usage::
+
+    python benchmarks/bench_locate_speed.py [--reps 3] [--small]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from plenoptrack.calibration.fit import CalibrationFile
+from plenoptrack.io import read_image, write_tiff
+from plenoptrack.lightfield import perspective_views
+from plenoptrack.lightfield.decode import decode, decode_white
+from plenoptrack.locate.perspective import LocateParams, locate, locate_views
+from plenoptrack.mla.grid import MicrolensGrid
+
+CACHE = Path(os.environ.get("PLENOPTRACK_BENCH_CACHE", "/tmp/plenoptrack_bench_locate"))
+STAGES = ("t_segment_s", "t_cluster_s", "t_triangulate_s", "t_add_s", "t_shape_s")
+
+
+def _rig(name: str):
+    d = CACHE / name
+    if not (d / "cal.json").exists():
+        sys.path.insert(0, str(Path(__file__).parent))
+        import bench_locate  # calibrates and caches the rig (many minutes for 29 MP)
+
+        if name == "rig6600":
+            from plenoptrack.simulate import seed_camera
+
+            bench_locate._cached_rig(name, bench_locate._distorted(seed_camera()), 4)
+        else:
+            bench_locate.rig_1600()
+    grid = MicrolensGrid.load(d / "mla.json")
+    return grid, CalibrationFile.load(d / "cal.json", grid), read_image(d / "white.tif")
+
+
+def _frame(grid: MicrolensGrid, small: bool) -> np.ndarray:
+    """The benchmark frame, rendered once and cached as a TIFF."""
+    from plenoptrack.simulate import SphereField, random_spheres, render
+
+    n, rays, name = (40, 16, "frame40_small.tif") if small else (500, 4, "frame500_seed1.tif")
+    p = CACHE / name
+    if not p.exists():
+        cam = grid.require_camera()
+        mag = abs(cam.main_lens.magnification)
+        w = cam.sensor.width_px * cam.sensor.pixel_pitch_mm / mag
+        h = cam.sensor.height_px * cam.sensor.pixel_pitch_mm / mag
+        f = 0.5 if small else 0.45
+        truth = random_spheres(n, ((-f * w, f * w), (-f * h, f * h), (-8.0, 8.0)), (0.5, 1.0),
+                               seed=1)
+        img = render(cam, SphereField(truth), rays_per_pixel=rays,
+                     seed=(101 if small else 201), tilt_deg=(3.0, -2.0)).image
+        write_tiff(p, img)
+    return read_image(p)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--reps", type=int, default=3)
+    ap.add_argument("--small", action="store_true", help="the 1.7 MP rig, 40 spheres")
+    a = ap.parse_args()
+    grid, cal, white = _rig("rig1600" if a.small else "rig6600")
+    img = _frame(grid, a.small)
+    print(f"frame {img.shape[1]}x{img.shape[0]} px, calibration {cal.method}, "
+          f"{a.reps} timed calls per mode after one warm-up call")
+    wf = decode_white(white, grid)  # precomputed once for the sequence figure
+    for cen in ("weighted", "binary"):
+        params = LocateParams(centroid=cen)
+        r = locate(img, grid, cal, background=white, params=params)  # warm-up
+        times, n_p = [], len(r.particles)
+        for _ in range(a.reps):
+            t = time.perf_counter()
+            r = locate(img, grid, cal, background=white, params=params)
+            el = time.perf_counter() - t
+            times.append(el)
+            st = ", ".join(f"{k[2:-2]} {r.info[k]:.2f}" for k in STAGES)
+            print(f"[{cen}] locate {el:.2f} s  [decode + views {el - r.info['t_total_s']:.2f}, "
+                  f"{st}]  {len(r.particles)} particles")
+        seq = []
+        for _ in range(a.reps):
+            t = time.perf_counter()
+            views = perspective_views(decode(img, grid, white=wf))
+            r2 = locate_views(views, cal.model, params=params)
+            seq.append(time.perf_counter() - t)
+        same = len(r2.particles) == n_p and np.allclose(
+            r2.particles.to_numpy(float), r.particles.to_numpy(float), equal_nan=True)
+        print(f"[{cen}] fastest locate {min(times):.2f} s/frame (target <= "
+              f"{'1' if a.small else '5'} s); background decoded once: fastest "
+              f"{min(seq):.2f} s/frame (same particles: {same})")
+
+
+if __name__ == "__main__":
+    main()

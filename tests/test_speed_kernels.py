@@ -1,0 +1,131 @@
+"""Exactness of the fast internals behind ``locate`` (issue 4 item 10) against the
+reference computations they replace: scikit-learn's k-means, the generic polynomial
+kernel, NumPy's NaN-median and decoding the white image with every frame."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+from plenoptrack.calibration import polynomial as poly_mod
+from plenoptrack.calibration.polynomial import Polynomial, exponents
+from plenoptrack.lightfield.decode import decode, decode_white
+from plenoptrack.locate.cluster import _kmeans, _one_openmp_thread
+from plenoptrack.segment import _robust_level
+
+
+def _clustered(rng, n, k, spread, offset=100.0):
+    centres = rng.uniform(-5, 5, (k, 2))
+    return centres[rng.integers(0, k, n)] + rng.normal(0, spread, (n, 2)) + offset
+
+
+def test_kmeans_labels_equal_sklearn():
+    """The step-by-step k-means++ / Lloyd run gives scikit-learn's labels exactly,
+    including ties (duplicated points, coordinates on a coarse grid, tight pairs)."""
+    from sklearn.cluster import KMeans
+
+    rng = np.random.default_rng(3)
+    with _one_openmp_thread():
+        for trial in range(40):
+            n = int(rng.integers(15, 1500))
+            k = int(rng.integers(2, min(n, 120)))
+            p = _clustered(rng, n, k, 0.05)
+            if trial % 4 == 0:
+                p[: n // 3] = p[0]
+            if trial % 5 == 0:
+                p = np.round(p, 1)
+            seed = int(rng.integers(0, 20))
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                ref = KMeans(n_clusters=k, init="k-means++", n_init=1, random_state=seed,
+                             max_iter=100, algorithm="lloyd").fit_predict(p)
+            assert np.array_equal(_kmeans(p, k, seed, 1, 100), ref), trial
+
+
+@pytest.mark.parametrize("n_in,order", [(5, 3), (3, 3), (2, 4), (3, 1)])
+def test_polynomial_kernel_matches_generic(n_in, order):
+    """Values and derivatives of the chained-monomial kernel equal the generic one (both
+    the serial and the threaded row counts), and the derivatives are those of the
+    polynomial (central differences)."""
+    rng = np.random.default_rng(n_in * 10 + order)
+    exps = exponents(n_in, order)
+    red = rng.normal(size=(4, len(exps), 2))
+    inv = rng.uniform(0.5, 2.0, n_in)
+    for n in (37, poly_mod._PARALLEL_ROWS + 5):
+        q = rng.uniform(-1, 1, (n, n_in))
+        grp = rng.integers(0, 4, n)
+        for nj in sorted({0, min(3, n_in), n_in}):
+            v0, j0 = poly_mod._eval_jac_generic(q, grp, red, exps, inv, nj)
+            v1, j1 = poly_mod._eval_jac(q, grp, red, exps, inv, nj)
+            assert v1.shape == v0.shape and j1.shape == j0.shape
+            np.testing.assert_allclose(v1, v0, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(j1, j0, rtol=0, atol=1e-12)
+    # derivatives in physical units against central differences of a fitted polynomial
+    x = rng.uniform(-3, 7, (400, n_in))
+    y = np.column_stack([np.sin(x).sum(axis=1), (x ** 2).sum(axis=1)])
+    p = Polynomial.fit(x, y, order)
+    val, jac = p.evaluate(x[:20])
+    h = 1e-6
+    for c in range(n_in):
+        d = np.zeros(n_in)
+        d[c] = h
+        num = (p(x[:20] + d) - p(x[:20] - d)) / (2 * h)
+        np.testing.assert_allclose(jac[:, :, c], num, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(val, p.design(x[:20]) @ p.coef, rtol=0, atol=1e-10)
+
+
+def test_fixed_tail_projection_matches_full_polynomial():
+    """``_eval_fixed_tail`` (values only, and refused when the tails are too varied)
+    equals the 5-input polynomial."""
+    rng = np.random.default_rng(7)
+    x = rng.uniform(-1, 1, (3000, 5))
+    y = np.column_stack([x[:, 0] + 0.1 * x[:, 3] * x[:, 2], x[:, 1] ** 2 - x[:, 4]])
+    p = Polynomial.fit(x, y, 3)
+    uv = rng.uniform(-1, 1, (9, 2))[rng.integers(0, 9, 5000)]
+    xyz = rng.uniform(-1, 1, (5000, 3))
+    val, jac = p._eval_fixed_tail(xyz, uv, 0)
+    assert jac.shape == (5000, 2, 0)
+    np.testing.assert_allclose(val, p(np.column_stack([xyz, uv])), rtol=0, atol=1e-12)
+    assert p._eval_fixed_tail(xyz, rng.uniform(-1, 1, (5000, 2)), 0, max_groups=100) is None
+
+
+def test_robust_level_equals_numpy_nanmedian():
+    rng = np.random.default_rng(0)
+    sig = rng.normal(0.0, 1.0, (6, 61, 47)).astype(np.float32)
+    sig[:, :5] = np.nan
+    sig[1] = np.nan
+    sig[2, ::2] = np.round(sig[2, ::2], 1)  # ties
+    sub = sig[:, ::3, ::3].reshape(6, -1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        med = np.nanmedian(sub, axis=1)
+        mad = np.nanmedian(np.abs(sub - med[:, None]), axis=1)
+    lev, noise = _robust_level(sig)
+    assert np.array_equal(lev, med.astype(np.float64), equal_nan=True)
+    assert np.array_equal(noise, 1.4826 * mad.astype(np.float64), equal_nan=True)
+
+
+def test_decode_with_white_decoded_once(tmp_path):
+    """A white image decoded once gives the light field of decoding it with the frame;
+    one made for other offsets is refused."""
+    from plenoptrack.errors import PlenoptrackError
+    from plenoptrack.simulate import ideal_grid, small_camera
+
+    cam = small_camera(width_px=320, height_px=240)
+    grid = ideal_grid(cam)
+    rng = np.random.default_rng(1)
+    h, w = grid.image_shape
+    yy, xx = np.mgrid[0:h, 0:w]
+    white = (1000 + 200 * np.cos(xx / 7.0) * np.sin(yy / 5.0)).astype(np.float32)
+    white[:, :9] = 5.0  # dim: invalid samples
+    raw = (white * rng.uniform(0.2, 1.0, white.shape)).astype(np.float32)
+    ref = decode(raw, grid, white=white)
+    wf = decode_white(white, grid)
+    got = decode(raw, grid, white=wf)
+    assert np.array_equal(got.samples, ref.samples, equal_nan=True)
+    assert np.isnan(ref.samples).any() and got.normalised
+    assert got.meta["white_reference"] == ref.meta["white_reference"]
+    with pytest.raises(PlenoptrackError, match="another grid"):
+        decode(raw, grid, white=wf, samples1d=7)
