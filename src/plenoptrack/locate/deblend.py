@@ -7,13 +7,14 @@ images but not overlapping ones. In a dense field a particle can overlap a neigh
 every view (both near one line of sight, or a group of three), and then neither is
 located. :func:`deblend_regions` re-measures such regions with an image model:
 
-``x(p) = a * (1 - prod_k (1 - D_k(p))) + b``,  ``D_k(p) = Phi((r_k - |p - c_k|) / w_k)``
+``x(p) = a * (1 - prod_k (1 - D_k(p))) + b``,  ``D_k(p) = S((r_k - |p - c_k|) / w_k)``
 
 the flattened signal ``x`` (particles positive) of every pixel ``p`` of the region's
 bounding box (grown by ``pad_px``; pixels of other regions are left out) is that of
-opaque discs of centre ``c_k``, radius ``r_k`` and edge blur ``w_k`` (``Phi`` the normal
-CDF: a disc convolved with a Gaussian edge, the view's sub-aperture defocus and pixel
-integration), contrast ``a`` and offset ``b``. The fits (``K = 1, 2, 3``) run as one
+opaque discs of centre ``c_k``, radius ``r_k`` and edge blur ``w_k`` (``S(z) = 1 / (1 +
+exp(-1.702 z))``, the logistic that approximates the normal CDF to 0.01: a disc edge
+blurred by a Gaussian, the view's sub-aperture defocus and pixel integration), contrast
+``a`` and offset ``b``. The fits (``K = 1, 2, 3``) run as one
 batched Levenberg-Marquardt over all regions (analytic Jacobian). ``K + 1`` discs replace
 ``K`` when they lower the residual sum of squares to below ``gain`` times that of ``K``
 discs, the ``K``-disc residual is well above the noise, and every disc is plausible: a
@@ -35,19 +36,16 @@ import math
 import numpy as np
 import pandas as pd
 from numba import njit, prange
-from scipy.ndimage import binary_dilation
-from scipy.special import ndtr
 
 from plenoptrack.segment import COLUMNS, Segmentation
 
 __all__ = ["deblend_candidates", "deblend_regions", "fit_discs", "region_units"]
 
-_INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
-_INV_SQRT_2 = 1.0 / math.sqrt(2.0)
+#: slope of the logistic that approximates the normal CDF (max. difference 0.01)
+_LOGISTIC = 1.702
 _MIN_BLUR_PX = 0.3
 _MAX_BLUR_PX = 3.0
-_CHUNK = 128  # regions fitted together
-_SQUARE = np.ones((3, 3), dtype=bool)
+_CHUNK_PIXELS = 1_000_000  # regions fitted together: count x largest box, pixels
 
 
 def _unpack(p: np.ndarray, k: int):
@@ -61,8 +59,9 @@ def _model(p: np.ndarray, rc: np.ndarray, k: int) -> np.ndarray:
     dr = rc[:, :, None, 0] - row[:, None, :]  # (B, P, K)
     dc = rc[:, :, None, 1] - col[:, None, :]
     d = np.sqrt(dr * dr + dc * dc + 1e-9)
-    cover = ndtr((rad[:, None, :] - d) / blur[:, None, :])
-    return a[:, None] * (1.0 - np.prod(1.0 - cover, axis=2)) + b[:, None]
+    z = np.minimum(_LOGISTIC * (rad[:, None, :] - d) / blur[:, None, :], 50.0)
+    miss = 1.0 / (1.0 + np.exp(z))
+    return a[:, None] * (1.0 - np.prod(miss, axis=2)) + b[:, None]
 
 
 @njit(cache=True)
@@ -76,7 +75,7 @@ def _pixel(p, k, r, c, grad, jv, miss):  # pragma: no cover - numba
         dc = c - p[4 * q + 1]
         d = math.sqrt(dr * dr + dc * dc + 1e-9)
         z = (p[4 * q + 2] - d) / p[4 * q + 3]
-        miss[q] = 0.5 * math.erfc(z * _INV_SQRT_2)  # 1 - Phi(z)
+        miss[q] = 1.0 / (1.0 + math.exp(min(_LOGISTIC * z, 50.0)))  # 1 - D(z)
         prod *= miss[q]
     t = 1.0 - prod
     if grad:
@@ -90,7 +89,8 @@ def _pixel(p, k, r, c, grad, jv, miss):  # pragma: no cover - numba
             for j in range(k):
                 if j != q:
                     others *= miss[j]
-            g = a * others * _INV_SQRT_2PI * math.exp(-0.5 * z * z) / blur
+            # dD/dz = s D (1 - D)
+            g = a * others * _LOGISTIC * miss[q] * (1.0 - miss[q]) / blur
             jv[4 * q] = g * dr / d
             jv[4 * q + 1] = g * dc / d
             jv[4 * q + 2] = g
@@ -133,23 +133,13 @@ def _normal(p, k, rc, x, w, n, A, g):  # pragma: no cover - numba
     return sse
 
 
-@njit(cache=True)
-def _sse(p, k, rc, x, w, n):  # pragma: no cover - numba
-    jv = np.empty(1)
-    miss = np.empty(k)
-    sse = 0.0
-    for i in range(n):
-        if w[i] > 0:
-            res = _pixel(p, k, rc[i, 0], rc[i, 1], False, jv, miss) - x[i]
-            sse += res * res
-    return sse
-
-
 @njit(parallel=True, cache=True)
-def _lm_kernel(rc, x, w, npx, P, k, n_iter, r_max, sse_out):  # pragma: no cover - numba
-    """Levenberg-Marquardt of every row of ``P`` (in place), parallel over regions."""
+def _lm_kernel(rc, x, w, npx, rows, P, k, n_iter, r_max, sse_out):  # pragma: no cover
+    """Levenberg-Marquardt of every row of ``P`` (in place; patch ``rows[j]`` for row
+    ``j``), parallel over regions."""
     Q = 4 * k + 2
-    for b in prange(P.shape[0]):
+    for j in prange(P.shape[0]):
+        b = rows[j]
         n = npx[b]
         lo = np.empty(2)
         hi = np.empty(2)
@@ -157,13 +147,15 @@ def _lm_kernel(rc, x, w, npx, P, k, n_iter, r_max, sse_out):  # pragma: no cover
         hi[:] = -np.inf
         for i in range(n):
             if w[b, i] > 0:
-                for j in range(2):
-                    lo[j] = min(lo[j], rc[b, i, j])
-                    hi[j] = max(hi[j], rc[b, i, j])
-        p = P[b].copy()
-        _clamp1(p, k, lo, hi, r_max[b])
+                for e in range(2):
+                    lo[e] = min(lo[e], rc[b, i, e])
+                    hi[e] = max(hi[e], rc[b, i, e])
+        p = P[j].copy()
+        _clamp1(p, k, lo, hi, r_max[j])
         A = np.empty((Q, Q))
         g = np.empty(Q)
+        An = np.empty((Q, Q))
+        gn = np.empty(Q)
         M = np.empty((Q, Q))
         sse = _normal(p, k, rc[b], x[b], w[b], n, A, g)
         lam = 1e-2
@@ -180,25 +172,30 @@ def _lm_kernel(rc, x, w, npx, P, k, n_iter, r_max, sse_out):  # pragma: no cover
                 break
             step = np.linalg.solve(M, -g)
             pn = p + step
-            _clamp1(pn, k, lo, hi, r_max[b])
-            sn = _sse(pn, k, rc[b], x[b], w[b], n)
+            _clamp1(pn, k, lo, hi, r_max[j])
+            # the trial point's normal equations in the same pass as its SSE (most
+            # steps are accepted)
+            sn = _normal(pn, k, rc[b], x[b], w[b], n, An, gn)
             if sn < sse:
                 rel = (sse - sn) / max(sse, 1e-300)
                 p = pn
+                A, An = An, A
+                g, gn = gn, g
+                sse = sn
                 lam = max(lam / 3.0, 1e-7)
-                sse = _normal(p, k, rc[b], x[b], w[b], n, A, g)
-                if rel < 1e-4:
+                if rel < 1e-3:
                     break
             else:
                 lam *= 4.0
                 if lam > 1e6:
                     break
-        P[b] = p
-        sse_out[b] = sse
+        P[j] = p
+        sse_out[j] = sse
 
 
 def fit_discs(rc: np.ndarray, x: np.ndarray, w: np.ndarray, p0: np.ndarray, k: int, *,
-              n_iter: int = 30, r_max_px: np.ndarray | float = np.inf
+              n_iter: int = 20, r_max_px: np.ndarray | float = np.inf,
+              npx: np.ndarray | None = None, rows: np.ndarray | None = None
               ) -> tuple[np.ndarray, np.ndarray]:
     """Levenberg-Marquardt fit of ``k`` opaque discs to each of a batch of image patches.
 
@@ -219,6 +216,11 @@ def fit_discs(rc: np.ndarray, x: np.ndarray, w: np.ndarray, p0: np.ndarray, k: i
     r_max_px : float or ndarray (B,)
         Largest radius allowed, px. Centres are kept within the patch's fitted pixels,
         blurs within 0.3-3 px.
+    npx : ndarray of int (B,), optional
+        Number of fitted pixels of each patch when they come first in its row (as
+        :func:`_gather` writes them); default: any order, ``w > 0`` selects.
+    rows : ndarray of int, optional
+        Fit only these patches (``p0`` then has one row per entry); default all.
 
     Returns
     -------
@@ -230,17 +232,22 @@ def fit_discs(rc: np.ndarray, x: np.ndarray, w: np.ndarray, p0: np.ndarray, k: i
     B = len(p)
     if B == 0:
         return p, np.zeros(0)
-    ww = np.where(np.isfinite(x), w, 0.0).astype(np.float64)
-    # the fitted pixels of each patch first, so that the kernel loops over them only
-    order = np.argsort(ww <= 0, axis=1, kind="stable")
-    ww = np.take_along_axis(ww, order, axis=1)
-    xx = np.where(ww > 0, np.take_along_axis(np.asarray(x, float), order, axis=1), 0.0)
-    rcc = np.ascontiguousarray(np.take_along_axis(np.asarray(rc, float), order[..., None],
-                                                  axis=1))
-    npx = (ww > 0).sum(axis=1).astype(np.int64)
+    rows = np.arange(B, dtype=np.int64) if rows is None else np.asarray(rows, np.int64)
+    if npx is None:
+        ww = np.where(np.isfinite(x), w, 0.0).astype(np.float64)
+        # the fitted pixels of each patch first, so that the kernel loops over them only
+        order = np.argsort(ww <= 0, axis=1, kind="stable")
+        ww = np.take_along_axis(ww, order, axis=1)
+        xx = np.where(ww > 0, np.take_along_axis(np.asarray(x, float), order, axis=1), 0.0)
+        rcc = np.ascontiguousarray(np.take_along_axis(np.asarray(rc, float),
+                                                      order[..., None], axis=1))
+        npx = (ww > 0).sum(axis=1).astype(np.int64)
+    else:
+        ww, xx, rcc = (np.ascontiguousarray(a, dtype=np.float64) for a in (w, x, rc))
+        npx = np.asarray(npx, dtype=np.int64)
     r_max = np.broadcast_to(np.asarray(r_max_px, float), (B,)).astype(np.float64)
     sse = np.zeros(B)
-    _lm_kernel(rcc, xx, ww, npx, p, int(k), int(n_iter), r_max, sse)
+    _lm_kernel(rcc, xx, ww, npx, rows, p, int(k), int(n_iter), r_max, sse)
     return p, sse
 
 
@@ -280,14 +287,17 @@ def region_units(seg: Segmentation) -> dict[str, np.ndarray]:
 
 
 def deblend_candidates(seg: Segmentation, *, min_area_px: int = 8,
-                       max_area_px: float = np.inf, min_polar: float = 1.04,
+                       max_area_px: float = np.inf, min_polar: float = 1.07,
                        units: dict | None = None) -> np.ndarray:
     """Connected regions worth deblending (their ``parent`` labels): at least
     ``min_area_px`` and at most ``max_area_px`` pixels, and either cut into pieces by
     the splitting of merged regions or not disc-like, i.e. a normalised polar moment of
     inertia ``2 pi (mu_rr + mu_cc + 1/6) / area`` of at least ``min_polar`` (1 for a
-    disc; on the simulator 95 % of single particle images are below 1.04 and 87 % of
-    the regions of two overlapping images above it)."""
+    disc). On the simulator 95 % of single particle images are below 1.04 and ~78 % of
+    the regions of two overlapping images above 1.07 (87 % above 1.04); on the 29 MP
+    benchmark frame of 500 spheres the regions between 1.04 and 1.07 are a third of the
+    candidates at 1.04 but only 12 % of them split, so 1.07 keeps the frame within
+    its time budget (yield 0.978 against 0.986)."""
     if not seg.props or seg.labels is None:
         return np.zeros(0, dtype=np.int64)
     u = units if units is not None else region_units(seg)
@@ -299,62 +309,87 @@ def deblend_candidates(seg: Segmentation, *, min_area_px: int = 8,
     return np.flatnonzero(ok) + 1
 
 
-def _patches(seg: Segmentation, units: dict, labels: np.ndarray, pad: int):
-    """Pixel coordinates, signal and weights of each unit's bounding box grown by ``pad``
-    (clipped to the view), padded to a common length. Weight 1: a valid pixel of the unit
-    or of the background. Units within one pixel of the view's edge or of an invalid
-    pixel are dropped (partial images)."""
-    lab, sig = seg.labels, seg.signal
+@njit(cache=True)
+def _gather_kernel(lab, sig, level, parent0, labels, bbox, view, pad, rc, x, w,
+                   npx):  # pragma: no cover - numba
+    """Fitted pixels of each unit ``labels[b]`` (see :func:`_gather`); ``npx[b] = -1``
+    for a partial image."""
     n_v, n_r, n_c = lab.shape
-    bbox = units["bbox"]
-    view = units["view"]
-    parent0 = np.concatenate([[0], units["parent"]])  # parent of label, 0 -> 0
-    keep, boxes = [], []
-    for L in labels:
+    P = rc.shape[1]
+    for b in range(len(labels)):
+        L = labels[b]
         i = L - 1
-        b0, b1, b2, b3 = bbox[i]
+        b0, b1, b2, b3 = bbox[i, 0], bbox[i, 1], bbox[i, 2], bbox[i, 3]
+        npx[b] = -1
         if b0 < 1 or b1 < 1 or b2 > n_r - 2 or b3 > n_c - 2:
             continue
         m = view[i]
+        bad = False
+        for r in range(b0, b2 + 1):
+            for c in range(b1, b3 + 1):
+                if parent0[lab[m, r, c]] == L:
+                    for rr in range(r - 1, r + 2):
+                        for cc in range(c - 1, c + 2):
+                            v = sig[m, rr, cc]
+                            if v != v:
+                                bad = True
+            if bad:
+                break
+        if bad:
+            continue
         r0, c0 = max(b0 - pad, 0), max(b1 - pad, 0)
         r1, c1 = min(b2 + pad, n_r - 1), min(b3 + pad, n_c - 1)
-        patch = sig[m, r0:r1 + 1, c0:c1 + 1]
-        bad = ~np.isfinite(patch)
-        if bad.any():
-            mine = parent0[lab[m, r0:r1 + 1, c0:c1 + 1]] == L
-            near = mine.copy()
-            near[1:] |= mine[:-1]
-            near[:-1] |= mine[1:]
-            near[:, 1:] |= near[:, :-1].copy()
-            near[:, :-1] |= near[:, 1:].copy()
-            if (near & bad).any():
-                continue
-        keep.append(L)
-        boxes.append((m, r0, c0, r1, c1))
-    if not keep:
-        return np.zeros(0, np.int64), None
-    sizes = [(b[3] - b[1] + 1) * (b[4] - b[2] + 1) for b in boxes]
-    P = max(sizes)
-    B = len(keep)
+        n = 0
+        for r in range(r0, r1 + 1):
+            for c in range(c0, c1 + 1):
+                v = sig[m, r, c]
+                if v != v:
+                    continue
+                owner = parent0[lab[m, r, c]]
+                use = owner == L
+                if owner == 0:
+                    for rr in range(max(r - pad, b0), min(r + pad, b2) + 1):
+                        for cc in range(max(c - pad, b1), min(c + pad, b3) + 1):
+                            if parent0[lab[m, rr, cc]] == L:
+                                use = True
+                                break
+                        if use:
+                            break
+                if use and n < P:
+                    rc[b, n, 0] = r
+                    rc[b, n, 1] = c
+                    x[b, n] = v - level[m]
+                    w[b, n] = 1.0
+                    n += 1
+        npx[b] = n
+
+
+def _gather(seg: Segmentation, units: dict, labels: np.ndarray, pad: int):
+    """The fitted pixels of each unit: its own and the background within ``pad`` px
+    (Chebyshev) of it, inside its bounding box grown by ``pad`` (clipped to the view),
+    listed first in each row of the ``(B, P)`` arrays. Units within one pixel of the
+    view's edge or of an invalid pixel are dropped (partial images).
+
+    Returns ``labels`` kept and ``(rc, x, w, npx)`` (None when none is kept).
+    """
+    labels = np.asarray(labels, dtype=np.int64)
+    if not len(labels):
+        return labels, None
+    bb = units["bbox"][labels - 1]
+    P = int(((bb[:, 2] - bb[:, 0] + 1 + 2 * pad) * (bb[:, 3] - bb[:, 1] + 1 + 2 * pad)).max())
+    B = len(labels)
     rc = np.zeros((B, P, 2))
     x = np.zeros((B, P))
     w = np.zeros((B, P))
-    for j, ((m, r0, c0, r1, c1), L) in enumerate(zip(boxes, keep, strict=True)):
-        rr, cc = np.mgrid[r0:r1 + 1, c0:c1 + 1]
-        n = rr.size
-        rc[j, :n, 0] = rr.ravel()
-        rc[j, :n, 1] = cc.ravel()
-        vals = sig[m, r0:r1 + 1, c0:c1 + 1].ravel() - seg.level[m]
-        own2 = parent0[lab[m, r0:r1 + 1, c0:c1 + 1]]
-        # the unit and the background within ``pad`` px of it (the box's corners far
-        # from the unit carry no information on its discs)
-        near = binary_dilation(own2 == L, structure=_SQUARE, iterations=pad)
-        own = own2.ravel()
-        ok = ((own == L) | ((own == 0) & near.ravel())) & np.isfinite(vals)
-        x[j, :n] = np.where(ok, vals, 0.0)
-        w[j, :n] = ok
-        rc[j, n:] = rc[j, 0]
-    return np.asarray(keep, dtype=np.int64), (rc, x, w)
+    npx = np.zeros(B, dtype=np.int64)
+    parent0 = np.concatenate([[0], units["parent"]]).astype(np.int64)
+    _gather_kernel(seg.labels, seg.signal, np.asarray(seg.level, np.float64), parent0,
+                   labels, units["bbox"].astype(np.int64), units["view"].astype(np.int64),
+                   int(pad), rc, x, w, npx)
+    ok = npx > 0
+    if not ok.any():
+        return labels[:0], None
+    return labels[ok], (rc[ok], x[ok], w[ok], npx[ok])
 
 
 def _overlap_area(r1, r2, d):
@@ -436,8 +471,8 @@ def deblend_regions(seg: Segmentation, views, labels: np.ndarray, *,
         fields (3 frames, 97 views, 6100 regions, ``benchmarks/bench_locate.py`` rig):
         for single particle images the one-disc residual is a median 2.9 (95 %: 9)
         noise expectations and the two-disc gain a median 0.84; for two overlapping
-        images 50 and 0.06. With the defaults 0.25 % of single images are split and 87 %
-        of pairs (with the candidate test of :func:`deblend_candidates`).
+        images 50 and 0.06. With these defaults 0.25 % of single images are split and
+        87 % of the pairs that reach the fit.
     min_visible : float
         Least fraction of a disc's area not covered by the other discs.
     pad_px : int
@@ -462,8 +497,9 @@ def deblend_regions(seg: Segmentation, views, labels: np.ndarray, *,
     bb = units["bbox"][labels - 1]
     size = (bb[:, 2] - bb[:, 0] + 1 + 2 * pad_px) * (bb[:, 3] - bb[:, 1] + 1 + 2 * pad_px)
     labels = labels[np.argsort(size, kind="stable")]
+    size = np.sort(size, kind="stable")
     parts = []
-    for chunk in np.array_split(labels, max(1, math.ceil(len(labels) / _CHUNK))):
+    for chunk in _chunks(labels, size, _CHUNK_PIXELS):
         found = _deblend_chunk(seg, units, views, chunk, radii_mm, max_components,
                                gain, noise_factor, min_visible, pad_px)
         if found is not None:
@@ -472,6 +508,19 @@ def deblend_regions(seg: Segmentation, views, labels: np.ndarray, *,
         return empty
     out = pd.concat(parts, ignore_index=True)
     return out.sort_values(["view", "region"], kind="stable", ignore_index=True)
+
+
+def _chunks(labels: np.ndarray, size: np.ndarray, budget: int):
+    """Consecutive groups of ``labels`` (sorted by their box ``size``, px) whose count
+    times largest size stays within ``budget`` (at least one label per group)."""
+    i0 = 0
+    n = len(labels)
+    while i0 < n:
+        j = i0 + 1
+        while j < n and (j + 1 - i0) * size[j] <= budget:
+            j += 1
+        yield labels[i0:j]
+        i0 = j
 
 
 def _piece_init(seg: Segmentation, units: dict, labels: np.ndarray, k: int,
@@ -500,10 +549,10 @@ def _piece_init(seg: Segmentation, units: dict, labels: np.ndarray, k: int,
 
 def _deblend_chunk(seg, units, views, labels, radii_mm, max_components, gain, noise_factor,
                    min_visible, pad_px) -> pd.DataFrame | None:
-    labels, data = _patches(seg, units, labels, pad_px)
+    labels, data = _gather(seg, units, labels, pad_px)
     if data is None:
         return None
-    rc, x, w = data
+    rc, x, w, npx = data
     mm_px = float(seg.mm_per_px)
     r_lim = (radii_mm[0] / mm_px, radii_mm[1] / mm_px)
     i = labels - 1
@@ -518,7 +567,7 @@ def _deblend_chunk(seg, units, views, labels, radii_mm, max_components, gain, no
     r_cap = 1.5 * r_lim[1] + 2.0
     blur0 = np.full(len(i), 0.8)
     p1 = np.column_stack([r_bin, c_bin, np.sqrt(area / np.pi), blur0, a0, np.zeros(len(i))])
-    p1, sse1 = fit_discs(rc, x, w, p1, 1, r_max_px=r_cap)
+    p1, sse1 = fit_discs(rc, x, w, p1, 1, r_max_px=r_cap, npx=npx)
     # K = 2 (where one disc leaves more than the noise): from the pieces of a region cut
     # in two, otherwise from the second moments (two discs on the major axis)
     j2 = np.flatnonzero(sse1 > noise_sse)
@@ -533,7 +582,7 @@ def _deblend_chunk(seg, units, views, labels, radii_mm, max_components, gain, no
                           r_bin + h * er, c_bin + h * ec, r2, blur0, p1[:, 4], p1[:, 5]])
     p2 = _piece_init(seg, units, labels, 2, p2)
     sse2 = np.full(len(i), np.inf)
-    p2[j2], sse2[j2] = fit_discs(rc[j2], x[j2], w[j2], p2[j2], 2, r_max_px=r_cap)
+    p2[j2], sse2[j2] = fit_discs(rc, x, w, p2[j2], 2, r_max_px=r_cap, npx=npx, rows=j2)
     # the best model so far: K discs replace it when they lower its residual by ``gain``
     best_k = np.ones(len(i), dtype=np.int64)
     best_sse = sse1.copy()
@@ -556,7 +605,8 @@ def _deblend_chunk(seg, units, views, labels, radii_mm, max_components, gain, no
             init = _piece_init(seg, units, labels[jk], k, init)
             pk = np.zeros((len(i), 4 * k + 2))
             ssek = np.full(len(i), np.inf)
-            pk[jk], ssek[jk] = fit_discs(rc[jk], x[jk], w[jk], init, k, r_max_px=r_cap)
+            pk[jk], ssek[jk] = fit_discs(rc, x, w, init, k, r_max_px=r_cap, npx=npx,
+                                         rows=jk)
         if not len(jk):
             break
         ok = np.zeros(len(i), dtype=bool)

@@ -44,7 +44,7 @@ from plenoptrack.camera import Camera, ThinLens
 from plenoptrack.errors import PlenoptrackError
 from plenoptrack.lightfield import Views, decode, perspective_views
 from plenoptrack.locate.cluster import cluster_particle_images
-from plenoptrack.locate.deblend import deblend_candidates, deblend_regions, region_units
+from plenoptrack.locate.deblend import deblend_candidates, deblend_regions
 from plenoptrack.locate.shape import DEFAULT_METHOD as SHAPE_DEFAULT
 from plenoptrack.locate.shape import SHAPE_COLUMNS, measure_shapes
 from plenoptrack.mla.grid import MicrolensGrid
@@ -307,11 +307,15 @@ def locate_views(views: Views, model: LightFieldModel, *,
         info["n_deblended_images"] = n_new
         info["t_deblend_s"] = time.perf_counter() - td
         if n_new:
-            _rounds(st, ctx, info)
+            _rounds(st, ctx, info, min_deblended=0.5)
     else:
         info["n_deblended_images"] = 0
         info["t_deblend_s"] = 0.0
     info["n_inconsistent_removed"] = _drop_inconsistent(st, ctx)
+    info["n_duplicates_removed"] = _drop_duplicates(
+        st, ctx, float(cam._need("main_lens", "magnification")))
+    if info["n_duplicates_removed"]:  # the survivor may take its double's images
+        _attach_free(st, ctx, info)
     images, members, owner, tri = st.images, st.members, st.owner, st.tri
     res = ctx.res
     n_ghosts = _drop_merged_ghosts(model, members, owner, tri, images, uv_views, cam, res,
@@ -385,8 +389,12 @@ class _Context:
     n_v: int
 
 
-def _rounds(st: _State, ctx: _Context, info: dict) -> None:
-    """Steps 3a-3d of :func:`locate_views` until no particle is added (``max_rounds``)."""
+def _rounds(st: _State, ctx: _Context, info: dict, min_deblended: float = 0.0) -> None:
+    """Steps 3a-3d of :func:`locate_views` until no particle is added (``max_rounds``).
+
+    ``min_deblended``: least fraction of a new particle's images that must be deblended
+    disc centres (the rounds after deblending: what the other free images could form
+    the first rounds have found already; later clusters of them alone are fragments)."""
     import time
 
     params, n_v = ctx.params, ctx.n_v
@@ -424,18 +432,18 @@ def _rounds(st: _State, ctx: _Context, info: dict) -> None:
         info["t_triangulate_s"] = info.get("t_triangulate_s", 0.0) + time.perf_counter() - tt
         # add missing particle images (Table 15), repeated while images are added
         ta = time.perf_counter()
-        for _ in range(5):
-            added, st.members, st.owner = _add_missing(
-                ctx.model, st.members, st.owner, st.tri, st.view_of, st.st, ctx.uv_views,
-                ctx.add_radius, ctx.res, ctx.z_lo, ctx.z_hi, n_v)
-            if not len(added):
-                break
-            info["n_images_added"] = (info.get("n_images_added", 0)
-                                      + int(sum(len(a) for a in added.values())))
-            st.tri = _triangulate(ctx.model, st.members, st.st, ctx.uv_views, st.owner,
-                                  params.min_views, st.tri,
-                                  rows=np.array(sorted(added), dtype=np.int64))
+        _attach_free(st, ctx, info)
         info["t_add_s"] = info.get("t_add_s", 0.0) + time.perf_counter() - ta
+        if min_deblended > 0:
+            deb = st.images["deblended"].to_numpy(bool)
+            rows = np.arange(start, len(st.members))
+            m = st.members[rows]
+            n_img = (m >= 0).sum(axis=1)
+            frac = np.where(m >= 0, deb[np.maximum(m, 0)], False).sum(axis=1) / np.maximum(
+                n_img, 1)
+            for p in rows[(n_img > 0) & (frac < min_deblended)]:
+                st.owner[st.members[p][st.members[p] >= 0]] = -1
+                st.members[p] = -1
         # particles too weakly seen or outside the limits release their images
         _drop(st.tri, st.members, st.owner, params.min_views, ctx.z_lo, ctx.z_hi)
 
@@ -446,24 +454,38 @@ def _deblend(st: _State, seg, views: Views, ctx: _Context, info: dict) -> int:
     (taken from their particles, which are re-triangulated); the pieces join the pool
     and are first offered to the particles already located (Table 15), the rest go to
     the next rounds of clustering. Returns the number of pieces."""
+    import time
+
     params = ctx.params
     r_hi_px = params.radii_mm[1] / seg.mm_per_px
+    t0 = time.perf_counter()
     cand = deblend_candidates(seg, max_area_px=3 * np.pi * r_hi_px ** 2)
     new = deblend_regions(seg, views, cand, radii_mm=params.radii_mm)
+    info["t_deblend_fit_s"] = time.perf_counter() - t0
+    info["n_deblend_candidates"] = len(cand)
     if not len(new):
         return 0
-    parent = region_units(seg)["parent"]
+    parent = seg.props.get("parent", np.arange(1, len(seg.props["area_px"]) + 1))
     split = np.flatnonzero(np.isin(parent[st.images["region"].to_numpy(np.int64) - 1],
                                    new["region"].to_numpy()))
     had = st.owner[split]
     touched = np.unique(had[had >= 0])
-    for i in split[had >= 0]:
-        st.members[st.owner[i], st.view_of[i]] = -1
+    held = split[had >= 0]
+    st.members[st.owner[held], st.view_of[held]] = -1
     st.owner[split] = -2
     st.extend(new)
     if len(touched):
         st.tri = _triangulate(ctx.model, st.members, st.st, ctx.uv_views, st.owner,
                               params.min_views, st.tri, rows=touched)
+    _attach_free(st, ctx, info)
+    _drop(st.tri, st.members, st.owner, params.min_views, ctx.z_lo, ctx.z_hi)
+    return len(new)
+
+
+def _attach_free(st: _State, ctx: _Context, info: dict) -> None:
+    """Table 15 on the particles located so far: free images near their predicted
+    positions in views they lack are added and the particles re-triangulated, repeated
+    while images are added."""
     for _ in range(5):
         added, st.members, st.owner = _add_missing(
             ctx.model, st.members, st.owner, st.tri, st.view_of, st.st, ctx.uv_views,
@@ -473,10 +495,8 @@ def _deblend(st: _State, seg, views: Views, ctx: _Context, info: dict) -> int:
         info["n_images_added"] = (info.get("n_images_added", 0)
                                   + int(sum(len(a) for a in added.values())))
         st.tri = _triangulate(ctx.model, st.members, st.st, ctx.uv_views, st.owner,
-                              params.min_views, st.tri,
+                              ctx.params.min_views, st.tri,
                               rows=np.array(sorted(added), dtype=np.int64))
-    _drop(st.tri, st.members, st.owner, params.min_views, ctx.z_lo, ctx.z_hi)
-    return len(new)
 
 
 @dataclass
@@ -621,6 +641,51 @@ def _drop_merged_ghosts(model, members, owner, tri, images, uv_views, cam, res, 
             alive[a] = False
             removed += 1
     return removed
+
+
+def _drop_duplicates(st: _State, ctx: _Context, magnification: float,
+                     fraction: float = 0.35, floor_px: float = 0.75) -> int:
+    """Dissolve particles that are another particle measured twice.
+
+    Two particles whose predicted images nearly coincide (the median over the views of
+    the distance between their centres below ``fraction`` of the smaller image radius,
+    or below ``floor_px`` view pixels) are not two physical particles: the far one would
+    be hidden behind the near one in every view, and nothing could have measured it.
+    Such pairs arise when a particle's images are split between two clusters (noisy
+    centroids) or when deblended pieces of one particle's images form a second cluster.
+    The one seen in fewer views (then: the larger reprojection RMS) is dissolved.
+    Returns the number dissolved."""
+    from scipy.spatial import cKDTree
+
+    if st.tri is None:
+        return 0
+    live = np.flatnonzero((st.members >= 0).any(axis=1) & np.isfinite(st.tri.xyz[:, 0]))
+    if len(live) < 2:
+        return 0
+    rad = st.images["radius_mm"].to_numpy(float) * abs(magnification)
+    m = st.members[live]
+    r_p = np.nanmedian(np.where(m >= 0, rad[np.maximum(m, 0)], np.nan), axis=1)
+    n_v = ctx.n_v
+    pred = ctx.model.project(np.repeat(st.tri.xyz[live], n_v, axis=0),
+                             np.tile(ctx.uv_views, (len(live), 1))).reshape(len(live), n_v, 2)
+    centre = np.nanmean(pred, axis=1)
+    pairs = cKDTree(centre).query_pairs(2.0 * float(np.nanmax(r_p)))
+    n_views = (m >= 0).sum(axis=1)
+    gone = np.zeros(len(live), dtype=bool)
+    for a, b in sorted(pairs):
+        if gone[a] or gone[b]:
+            continue
+        d = np.nanmedian(np.hypot(*(pred[a] - pred[b]).T))
+        if not d < max(fraction * min(r_p[a], r_p[b]), floor_px * ctx.step_mm):
+            continue
+        ka = (n_views[a], -st.tri.rms[live[a]])
+        kb = (n_views[b], -st.tri.rms[live[b]])
+        weak = b if ka >= kb else a
+        gone[weak] = True
+        p = live[weak]
+        st.owner[st.members[p][st.members[p] >= 0]] = -1
+        st.members[p] = -1
+    return int(gone.sum())
 
 
 def _drop_inconsistent(st: _State, ctx: _Context, factor: float = 4.0,

@@ -301,6 +301,24 @@ def _neighbour_mask(n: int, h: float, offsets: np.ndarray) -> np.ndarray | None:
     return mask
 
 
+def _axes(region: np.ndarray) -> tuple[float, float, float, float]:
+    """Major and minor axis lengths (px), eccentricity and orientation (rad, skimage's
+    convention) of a binary region: the definitions of ``skimage.measure.regionprops``
+    (``axis_major_length = 4 sqrt(l1)`` of the inertia tensor's eigenvalues, ...),
+    without building a region object per particle."""
+    rr, cc = np.nonzero(region)
+    dr, dc = rr - rr.mean(), cc - cc.mean()
+    a, b, c = float(np.mean(dc * dc)), -float(np.mean(dr * dc)), float(np.mean(dr * dr))
+    tr, disc = 0.5 * (a + c), float(np.sqrt(0.25 * (a - c) ** 2 + b * b))
+    l1, l2 = tr + disc, max(tr - disc, 0.0)
+    ecc = float(np.sqrt(1.0 - l2 / l1)) if l1 > 0 else 0.0
+    if a - c == 0:
+        orient = np.pi / 4 if b < 0 else -np.pi / 4
+    else:
+        orient = 0.5 * float(np.arctan2(-2.0 * b, c - a))
+    return 4.0 * float(np.sqrt(l1)), 4.0 * float(np.sqrt(l2)), ecc, orient
+
+
 def _measure_one(patch: np.ndarray, h: float, dark: bool, method: str,
                  foreign: np.ndarray | None = None) -> np.ndarray:
     """Shape parameters of the region at the centre of one patch (NaN when impossible).
@@ -309,7 +327,7 @@ def _measure_one(patch: np.ndarray, h: float, dark: bool, method: str,
     they are cut off the particle's region and its contrast window.
     """
     from skimage.filters import threshold_otsu
-    from skimage.measure import label, regionprops
+    from skimage.measure import label
 
     nan = np.full(len(SHAPE_COLUMNS), np.nan)
     fin = np.isfinite(patch)
@@ -345,11 +363,9 @@ def _measure_one(patch: np.ndarray, h: float, dark: bool, method: str,
     depth = bg - float(patch[region].min()) if dark else float(patch[region].max()) - bg
     if not depth > max(MIN_CONTRAST_SIGMA * sigma, MIN_CONTRAST * abs(bg)):
         return nan
-    props = regionprops(region.astype(np.uint8))[0]
-    major = float(props.axis_major_length) * h
-    minor = float(props.axis_minor_length) * h
-    ecc = float(props.eccentricity)
-    orient = _orientation_deg(float(props.orientation))
+    major, minor, ecc, sk_orient = _axes(region)
+    major, minor = major * h, minor * h
+    orient = _orientation_deg(sk_orient)
     area_otsu = float(region.sum()) * h * h
     if method == "otsu":
         area = area_otsu
