@@ -9,11 +9,11 @@ the issue, and a sparser one). For both centroid modes it prints yield, ghosts, 
 sigma z, in-plane sigma (mm and as fractions of dz, dx from seed Eqs. 10-13), diameter MAE
 (mm and / dx) and seconds per frame of ``locate`` only (not rendering), per stage.
 
-Part 2 (speed, 29 MP): ``seed_camera()`` (6600 x 4400 px), 500 spheres, one frame at 4 rays
-per pixel. A DLFC for this sensor takes many minutes to render and fit, so the TIMING uses
-the exact micro-image grid (:func:`ideal_grid`) of an undistorted, untilted rig and a
-:class:`ThinLensModel` with identity pose; it says so in the output. Yield against the truth
-is printed as a sanity check of that timing.
+Part 2 (29 MP): ``seed_camera()`` (6600 x 4400 px) with the same distortion and tilt and its
+own DLFC; 40 spheres (accuracy, 2 frames at 16 rays per pixel) and 500 spheres (speed, one
+frame at 4 rays per pixel). The background is decoded once for the sequence
+(:func:`decode_white`, not timed); the time is per frame: decoding + location. The rig is
+calibrated once (many minutes) and cached under ``/tmp/plenoptrack_bench_locate/rig6600``.
 
 Usage::
 
@@ -35,6 +35,7 @@ from plenoptrack.calibration.fit import CalibrationFile
 from plenoptrack.camera import Camera
 from plenoptrack.io import read_image, write_tiff
 from plenoptrack.lightfield import decode, perspective_views
+from plenoptrack.lightfield.decode import decode_white
 from plenoptrack.locate.perspective import LocateParams, locate
 from plenoptrack.mla.grid import MicrolensGrid
 from plenoptrack.simulate import (
@@ -192,6 +193,9 @@ def part2(seeds: list[int]) -> None:
     w, h = field_mm(cam)
     print(f"\n== 29 MP rig {cam.sensor.width_px}x{cam.sensor.height_px}, k1 0.05, tilt {TILT}, "
           f"DLFC ({cal.method} order {cal.order}) ==")
+    # one background for the sequence, decoded once (not timed; the same result as
+    # passing the raw white image, which costs 0.1-0.4 s more per frame)
+    bg = decode_white(white, grid, samples1d=LocateParams().samples1d)
     for n, rays in ((40, 16), (500, 4)):
         for seed in (seeds[:2] if n == 40 else seeds[:1]):
             truth = random_spheres(n, ((-0.45 * w, 0.45 * w), (-0.45 * h, 0.45 * h),
@@ -200,7 +204,7 @@ def part2(seeds: list[int]) -> None:
                          tilt_deg=TILT).image
             for cen in ("weighted", "binary"):
                 t = time.perf_counter()
-                r = locate(img, grid, cal, background=white, params=LocateParams(centroid=cen))
+                r = locate(img, grid, cal, background=bg, params=LocateParams(centroid=cen))
                 el = time.perf_counter() - t
                 s = score_particles(r.particles, truth)
                 m = s.summary

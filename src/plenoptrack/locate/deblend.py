@@ -43,6 +43,9 @@ __all__ = ["deblend_candidates", "deblend_regions", "fit_discs", "region_units"]
 
 #: slope of the logistic that approximates the normal CDF (max. difference 0.01)
 _LOGISTIC = 1.702
+#: fast-math flags of the per-pixel kernels: reassociation and contraction, but NaN and
+#: infinity semantics kept (the solver tests for them)
+_FASTMATH = {"reassoc", "contract", "arcp", "afn"}
 _MIN_BLUR_PX = 0.3
 _MAX_BLUR_PX = 3.0
 _CHUNK_PIXELS = 1_000_000  # regions fitted together: count x largest box, pixels
@@ -64,10 +67,10 @@ def _model(p: np.ndarray, rc: np.ndarray, k: int) -> np.ndarray:
     return a[:, None] * (1.0 - np.prod(miss, axis=2)) + b[:, None]
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=_FASTMATH)
 def _pixel(p, k, r, c, grad, jv, miss):  # pragma: no cover - numba
     """Model value at pixel (r, c); its gradient in ``jv`` when ``grad`` (``miss``: a
-    work array of length ``k``)."""
+    work array of length ``3 k``: per disc ``1 - D``, distance, ``z``)."""
     a = p[4 * k]
     prod = 1.0
     for q in range(k):
@@ -75,24 +78,25 @@ def _pixel(p, k, r, c, grad, jv, miss):  # pragma: no cover - numba
         dc = c - p[4 * q + 1]
         d = math.sqrt(dr * dr + dc * dc + 1e-9)
         z = (p[4 * q + 2] - d) / p[4 * q + 3]
-        miss[q] = 1.0 / (1.0 + math.exp(min(_LOGISTIC * z, 50.0)))  # 1 - D(z)
-        prod *= miss[q]
+        m = 1.0 / (1.0 + math.exp(min(_LOGISTIC * z, 50.0)))  # 1 - D(z)
+        miss[q] = m
+        miss[k + q] = d
+        miss[2 * k + q] = z
+        prod *= m
     t = 1.0 - prod
     if grad:
         for q in range(k):
-            dr = r - p[4 * q]
-            dc = c - p[4 * q + 1]
-            d = math.sqrt(dr * dr + dc * dc + 1e-9)
+            d = miss[k + q]
+            z = miss[2 * k + q]
             blur = p[4 * q + 3]
-            z = (p[4 * q + 2] - d) / blur
             others = 1.0
             for j in range(k):
                 if j != q:
                     others *= miss[j]
             # dD/dz = s D (1 - D)
             g = a * others * _LOGISTIC * miss[q] * (1.0 - miss[q]) / blur
-            jv[4 * q] = g * dr / d
-            jv[4 * q + 1] = g * dc / d
+            jv[4 * q] = g * (r - p[4 * q]) / d
+            jv[4 * q + 1] = g * (c - p[4 * q + 1]) / d
             jv[4 * q + 2] = g
             jv[4 * q + 3] = -g * z
         jv[4 * k] = t
@@ -109,12 +113,12 @@ def _clamp1(p, k, lo, hi, r_max):  # pragma: no cover - numba
         p[4 * q + 3] = min(max(p[4 * q + 3], _MIN_BLUR_PX), _MAX_BLUR_PX)
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=_FASTMATH)
 def _normal(p, k, rc, x, w, n, A, g):  # pragma: no cover - numba
     """Normal equations ``A = J^T J``, ``g = J^T r`` and the SSE at ``p``."""
     Q = 4 * k + 2
     jv = np.empty(Q)
-    miss = np.empty(k)
+    miss = np.empty(3 * k)
     A[:] = 0.0
     g[:] = 0.0
     sse = 0.0
@@ -287,25 +291,35 @@ def region_units(seg: Segmentation) -> dict[str, np.ndarray]:
 
 
 def deblend_candidates(seg: Segmentation, *, min_area_px: int = 8,
-                       max_area_px: float = np.inf, min_polar: float = 1.07,
+                       max_area_px: float = np.inf, min_polar: float = 1.04,
+                       polar_any: float = 1.07, min_eccentricity: float = 0.55,
                        units: dict | None = None) -> np.ndarray:
-    """Connected regions worth deblending (their ``parent`` labels): at least
-    ``min_area_px`` and at most ``max_area_px`` pixels, and either cut into pieces by
-    the splitting of merged regions or not disc-like, i.e. a normalised polar moment of
-    inertia ``2 pi (mu_rr + mu_cc + 1/6) / area`` of at least ``min_polar`` (1 for a
-    disc). On the simulator 95 % of single particle images are below 1.04 and ~78 % of
-    the regions of two overlapping images above 1.07 (87 % above 1.04); on the 29 MP
-    benchmark frame of 500 spheres the regions between 1.04 and 1.07 are a third of the
-    candidates at 1.04 but only 12 % of them split, so 1.07 keeps the frame within
-    its time budget (yield 0.978 against 0.986)."""
+    """Connected regions worth deblending (their ``parent`` labels).
+
+    A candidate has at least ``min_area_px`` and at most ``max_area_px`` pixels and is
+    either cut into pieces by the splitting of merged regions or not disc-like: a
+    normalised polar moment of inertia ``2 pi (mu_rr + mu_cc + 1/6) / area`` (1 for a
+    disc) of at least ``polar_any``, or of at least ``min_polar`` with an eccentricity of
+    at least ``min_eccentricity``. Measured on the simulator: 95 % of single particle
+    images have a polar moment below 1.04 and 87 % of the regions of two overlapping
+    images above it; on the 29 MP benchmark frame of 500 spheres the regions between
+    1.04 and 1.07 are a third of all such candidates, and of them only those with an
+    eccentricity above 0.6 split (62 %, against 0-3 % below 0.6), so the eccentricity
+    test halves the work at no loss.
+    """
     if not seg.props or seg.labels is None:
         return np.zeros(0, dtype=np.int64)
     u = units if units is not None else region_units(seg)
     own = u["parent"] == np.arange(1, len(u["parent"]) + 1)
     area = u["area_px"]
     polar = 2.0 * np.pi * (u["mu_rr"] + u["mu_cc"] + 1.0 / 6.0) / np.maximum(area, 1)
+    tr = 0.5 * (u["mu_rr"] + u["mu_cc"])
+    disc = np.sqrt(0.25 * (u["mu_rr"] - u["mu_cc"]) ** 2 + u["mu_rc"] ** 2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ecc = np.sqrt(np.clip(1.0 - (tr - disc) / (tr + disc), 0.0, 1.0))
+    shape = (polar >= polar_any) | ((polar >= min_polar) & (ecc >= min_eccentricity))
     ok = own & (area >= min_area_px) & (area <= max_area_px)
-    ok &= (polar >= min_polar) | (u["n_pieces"] > 1)
+    ok &= shape | (u["n_pieces"] > 1)
     return np.flatnonzero(ok) + 1
 
 

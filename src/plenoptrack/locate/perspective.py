@@ -43,6 +43,7 @@ from plenoptrack.calibration.model import LightFieldModel
 from plenoptrack.camera import Camera, ThinLens
 from plenoptrack.errors import PlenoptrackError
 from plenoptrack.lightfield import Views, decode, perspective_views
+from plenoptrack.lightfield.decode import WhiteField
 from plenoptrack.locate.cluster import cluster_particle_images
 from plenoptrack.locate.deblend import deblend_candidates, deblend_regions
 from plenoptrack.locate.shape import DEFAULT_METHOD as SHAPE_DEFAULT
@@ -190,7 +191,7 @@ def locate(
     calibration: CalibrationFile | LightFieldModel,
     *,
     camera: Camera | None = None,
-    background: np.ndarray | None = None,
+    background: np.ndarray | WhiteField | None = None,
     params: LocateParams | None = None,
     raw_path=None,
 ) -> LocateResult:
@@ -206,9 +207,11 @@ def locate(
         Volumetric calibration (DLFC, VDW or thin lens).
     camera : Camera, optional
         Optics for the views' mm coordinates (default the grid's).
-    background : ndarray (H, W), optional
+    background : ndarray (H, W) or WhiteField, optional
         Background (flat-field) image: the views are divided by its views (seed
-        ``backgroundNormalization``).
+        ``backgroundNormalization``). For a sequence of frames decode it once with
+        :func:`plenoptrack.lightfield.decode.decode_white` (same ``samples1d``) and pass
+        that: the same result, 0.1-0.4 s less per frame.
     params : LocateParams, optional
         Table 10 parameters (defaults as the seed, see :class:`LocateParams`).
 
@@ -226,12 +229,13 @@ def locate(
 
 
 def frame_views(raw: np.ndarray, grid: MicrolensGrid, *, samples1d: int = 11,
-                camera: Camera | None = None, background: np.ndarray | None = None,
+                camera: Camera | None = None,
+                background: np.ndarray | WhiteField | None = None,
                 raw_path=None) -> Views:
     """The perspective views a frame is located in (step 1 of :func:`locate`): checked
     against the grid, decoded with ``samples1d``, divided by the background's views."""
     grid.check_image(raw, raw_path)
-    if background is not None:
+    if background is not None and not isinstance(background, WhiteField):
         grid.check_image(background, "background image")
     cam = camera if camera is not None else grid.camera
     lf = decode(raw, grid, samples1d=samples1d, white=background, camera=cam,
@@ -312,15 +316,17 @@ def locate_views(views: Views, model: LightFieldModel, *,
         info["n_deblended_images"] = 0
         info["t_deblend_s"] = 0.0
     info["n_inconsistent_removed"] = _drop_inconsistent(st, ctx)
+    res = ctx.res
+    # virtual particles of merged images first: a duplicate pair may be one of them and
+    # the particle it hides
+    info["n_merged_ghosts_removed"] = _drop_merged_ghosts(
+        model, st.members, st.owner, st.tri, st.images, uv_views, cam, res, z_lo, z_hi,
+        n_v) if st.tri is not None else 0
     info["n_duplicates_removed"] = _drop_duplicates(
         st, ctx, float(cam._need("main_lens", "magnification")))
     if info["n_duplicates_removed"]:  # the survivor may take its double's images
         _attach_free(st, ctx, info)
     images, members, owner, tri = st.images, st.members, st.owner, st.tri
-    res = ctx.res
-    n_ghosts = _drop_merged_ghosts(model, members, owner, tri, images, uv_views, cam, res,
-                                   z_lo, z_hi, n_v) if tri is not None else 0
-    info["n_merged_ghosts_removed"] = n_ghosts
     keep = np.flatnonzero((members >= 0).any(axis=1)) if len(members) else np.zeros(0, int)
     ts = time.perf_counter()
     particles, img_table = _tables(images, members, owner, keep, tri, model, views, res,
