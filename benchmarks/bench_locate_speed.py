@@ -39,7 +39,7 @@ from plenoptrack.locate.perspective import LocateParams, locate, locate_views
 from plenoptrack.mla.grid import MicrolensGrid
 
 CACHE = Path(os.environ.get("PLENOPTRACK_BENCH_CACHE", "/tmp/plenoptrack_bench_locate"))
-STAGES = ("t_segment_s", "t_cluster_s", "t_triangulate_s", "t_add_s", "t_shape_s")
+STAGES = ("t_segment_s", "t_cluster_s", "t_triangulate_s", "t_add_s", "t_deblend_s", "t_shape_s")
 
 
 def _rig(name: str):

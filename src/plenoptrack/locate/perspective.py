@@ -421,7 +421,8 @@ def _rounds(st: _State, ctx: _Context, info: dict, min_deblended: float = 0.0) -
         info["t_cluster_s"] = info.get("t_cluster_s", 0.0) + time.perf_counter() - tc
         info.setdefault("rounds", []).append(
             {"k_initial": cr.k_initial, "k_final": cr.k_final, "n_particles": cr.n_particles,
-             "n_unassigned": cr.n_unassigned})
+             "n_unassigned": cr.n_unassigned, "n_free": len(free),
+             "t_cluster_s": time.perf_counter() - tc})
         if cr.n_particles == 0:
             break
         new = np.full((cr.n_particles, n_v), -1, dtype=np.int64)
