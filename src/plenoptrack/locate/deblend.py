@@ -56,17 +56,6 @@ def _unpack(p: np.ndarray, k: int):
     return d[..., 0], d[..., 1], d[..., 2], d[..., 3], p[:, 4 * k], p[:, 4 * k + 1]
 
 
-def _model(p: np.ndarray, rc: np.ndarray, k: int) -> np.ndarray:
-    """Model values (B, P) of the disc union at pixel coordinates ``rc`` (B, P, 2)."""
-    row, col, rad, blur, a, b = _unpack(p, k)
-    dr = rc[:, :, None, 0] - row[:, None, :]  # (B, P, K)
-    dc = rc[:, :, None, 1] - col[:, None, :]
-    d = np.sqrt(dr * dr + dc * dc + 1e-9)
-    z = np.minimum(_LOGISTIC * (rad[:, None, :] - d) / blur[:, None, :], 50.0)
-    miss = 1.0 / (1.0 + np.exp(z))
-    return a[:, None] * (1.0 - np.prod(miss, axis=2)) + b[:, None]
-
-
 @njit(cache=True, fastmath=_FASTMATH)
 def _pixel(p, k, r, c, grad, jv, miss):  # pragma: no cover - numba
     """Model value at pixel (r, c); its gradient in ``jv`` when ``grad`` (``miss``: a
@@ -195,6 +184,24 @@ def _lm_kernel(rc, x, w, npx, rows, P, k, n_iter, r_max, sse_out):  # pragma: no
                     break
         P[j] = p
         sse_out[j] = sse
+
+
+@njit(parallel=True, cache=True)
+def _residual_peak(rc, x, w, npx, rows, P, k, out):  # pragma: no cover - numba
+    """For row ``j`` (patch ``rows[j]``): the pixel where the data most exceed the
+    ``k``-disc model ``P[j]`` (``out[j]``: row, col)."""
+    for j in prange(P.shape[0]):
+        b = rows[j]
+        jv = np.empty(1)
+        miss = np.empty(3 * k)
+        best = -np.inf
+        for i in range(npx[b]):
+            if w[b, i] > 0:
+                res = x[b, i] - _pixel(P[j], k, rc[b, i, 0], rc[b, i, 1], False, jv, miss)
+                if res > best:
+                    best = res
+                    out[j, 0] = rc[b, i, 0]
+                    out[j, 1] = rc[b, i, 1]
 
 
 def fit_discs(rc: np.ndarray, x: np.ndarray, w: np.ndarray, p0: np.ndarray, k: int, *,
@@ -610,9 +617,9 @@ def _deblend_chunk(seg, units, views, labels, radii_mm, max_components, gain, no
             if not len(jk):
                 break
             prev = pk[jk]
-            xh = _model(prev, rc[jk], k - 1)
-            miss = np.where(w[jk] > 0, x[jk] - xh, -np.inf)
-            pos = rc[jk, np.argmax(miss, axis=1)]
+            pos = np.zeros((len(jk), 2))
+            _residual_peak(rc, x, w, npx, jk.astype(np.int64), np.ascontiguousarray(prev),
+                           k - 1, pos)
             init = np.column_stack([prev[:, :4 * (k - 1)], pos[:, 0], pos[:, 1],
                                     prev[:, 2:4 * (k - 1):4].min(axis=1),
                                     np.full(len(jk), 0.8), prev[:, -2], prev[:, -1]])

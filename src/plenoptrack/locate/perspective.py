@@ -371,6 +371,12 @@ class _State:
         self.view_of = self.images["view"].to_numpy(np.int64)
         self.st = self.images[["s_mm", "t_mm"]].to_numpy(float).reshape(-1, 2)
 
+    def dissolve(self, rows: np.ndarray) -> None:
+        """Dissolve particles ``rows``: their images become free."""
+        m = self.members[rows]
+        self.owner[m[m >= 0]] = -1
+        self.members[rows] = -1
+
     def extend(self, new: pd.DataFrame) -> None:
         """Append images (free)."""
         self.images = pd.concat([self.images, new[self.images.columns]], ignore_index=True)
@@ -448,9 +454,7 @@ def _rounds(st: _State, ctx: _Context, info: dict, min_deblended: float = 0.0) -
             n_img = (m >= 0).sum(axis=1)
             frac = np.where(m >= 0, deb[np.maximum(m, 0)], False).sum(axis=1) / np.maximum(
                 n_img, 1)
-            for p in rows[(n_img > 0) & (frac < min_deblended)]:
-                st.owner[st.members[p][st.members[p] >= 0]] = -1
-                st.members[p] = -1
+            st.dissolve(rows[(n_img > 0) & (frac < min_deblended)])
         # particles too weakly seen or outside the limits release their images
         _drop(st.tri, st.members, st.owner, params.min_views, ctx.z_lo, ctx.z_hi)
 
@@ -689,9 +693,7 @@ def _drop_duplicates(st: _State, ctx: _Context, magnification: float,
         kb = (n_views[b], -st.tri.rms[live[b]])
         weak = b if ka >= kb else a
         gone[weak] = True
-        p = live[weak]
-        st.owner[st.members[p][st.members[p] >= 0]] = -1
-        st.members[p] = -1
+        st.dissolve(live[weak:weak + 1])
     return int(gone.sum())
 
 
@@ -713,9 +715,7 @@ def _drop_inconsistent(st: _State, ctx: _Context, factor: float = 4.0,
         return 0
     limit = max(factor * float(np.median(st.tri.rms[live])), floor_px * ctx.step_mm)
     bad = live[st.tri.rms[live] > limit]
-    for p in bad:
-        st.owner[st.members[p][st.members[p] >= 0]] = -1
-        st.members[p] = -1
+    st.dissolve(bad)
     return len(bad)
 
 
