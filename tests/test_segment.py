@@ -163,6 +163,16 @@ def test_empty_scene(rig):
     assert len(df) == 0 and list(df.columns) == COLUMNS
 
 
+def test_noiseless_empty_frame(rig):
+    """A frame with no particles and no photon noise (the noise-free white image divided
+    by itself: views constant up to float rounding, noise estimate 0): no particle
+    images, rather than thousands cut from the rounding errors."""
+    cam, g, white = rig
+    for gain in (0.98, 1.0):
+        views = perspective_views(decode(gain * white, g, white=white))
+        assert len(find_particle_images(views)) == 0
+
+
 def synthetic_views(rig, image):
     """A Views object of 3 identical copies of ``image`` (view pixel = grid step)."""
     cam, g, _ = rig

@@ -50,6 +50,7 @@ coordinates (``docs/conventions.md``).
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass, field
 from typing import Literal
 
@@ -914,6 +915,12 @@ def segment_views(
         np.negative(sig, out=sig)  # particles positive
     thr = _otsu_per_view(sig)
     level, noise = _robust_level(sig)
+    # a noiseless view (a synthetic or saturated frame) has a noise of 0 and Otsu would
+    # cut its rounding errors: the noise is at least 1e-4 of the view's intensity scale
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        scale = np.nanmedian(np.abs(imgs[:, ::3, ::3]).reshape(len(imgs), -1), axis=1)
+    noise = np.fmax(noise, 1e-4 * np.nan_to_num(scale, nan=0.0))
     thr_used = np.where(np.isfinite(thr), np.fmax(thr, level + min_snr * noise), np.nan)
     attrs = {"dark": bool(dark), "centroid": centroid, "thresholds": thr_used,
              "mm_per_px": mm_per_px}
