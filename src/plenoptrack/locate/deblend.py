@@ -1,4 +1,4 @@
-"""Deblending of merged particle images: a region is fitted as the union of 1-3 discs.
+"""Deblending of merged particle images: a region is fitted as the union of 1-4 discs.
 
 Where the images of two or three particles overlap in a view, thresholding gives one
 region whose centroid lies between them; splitting along necks
@@ -9,15 +9,15 @@ located. :func:`deblend_regions` re-measures such regions with an image model:
 
 ``x(p) = a * (1 - prod_k (1 - D_k(p))) + b``,  ``D_k(p) = S((r_k - |p - c_k|) / w_k)``
 
-the flattened signal ``x`` (particles positive) of every pixel ``p`` of the region's
-bounding box (grown by ``pad_px``; pixels of other regions are left out) is that of
+the flattened signal ``x`` (particles positive) of the region's pixels and of the
+background within ``pad_px`` of it (pixels of other regions are left out) is that of
 opaque discs of centre ``c_k``, radius ``r_k`` and edge blur ``w_k`` (``S(z) = 1 / (1 +
 exp(-1.702 z))``, the logistic that approximates the normal CDF to 0.01: a disc edge
 blurred by a Gaussian, the view's sub-aperture defocus and pixel integration), contrast
-``a`` and offset ``b``. The fits (``K = 1, 2, 3``) run as one
-batched Levenberg-Marquardt over all regions (analytic Jacobian). ``K + 1`` discs replace
-``K`` when they lower the residual sum of squares to below ``gain`` times that of ``K``
-discs, the ``K``-disc residual is well above the noise, and every disc is plausible: a
+``a`` and offset ``b``. The fits (``K = 1 .. max_components``) run as one batched
+Levenberg-Marquardt over all regions (analytic Jacobian, numba, parallel over regions).
+``K`` discs replace the best fewer when they lower its residual sum of squares below
+``gain`` times it, that residual is well above the noise, and every disc is plausible: a
 radius within the limits, a centre inside the region, and at least ``min_visible`` of
 its area not covered by the other discs (a disc hidden behind another is not measured).
 
@@ -25,8 +25,8 @@ The disc centres are the particle-image centres (unbiased by the overlap, unlike
 region's centroid); they are returned as particle images in the
 :data:`plenoptrack.segment.COLUMNS` format with ``region`` the label they came from, so
 the clustering, triangulation and the adding of missing images treat them like any other.
-The locator runs this on the regions left unexplained once every particle with clean
-views has been located (:func:`plenoptrack.locate.perspective.locate_views`).
+The locator runs this on every region that is not disc-like (:func:`deblend_candidates`)
+once the seed's loop has converged (:func:`plenoptrack.locate.perspective.locate_views`).
 """
 
 from __future__ import annotations
@@ -465,7 +465,8 @@ def _centres_in_region(seg: Segmentation, units: dict, labels: np.ndarray, p: np
 def deblend_regions(seg: Segmentation, views, labels: np.ndarray, *,
                     radii_mm: tuple[float, float] = (0.01, 2.0), max_components: int = 4,
                     gain: float = 0.3, noise_factor: float = 6.0,
-                    min_visible: float = 0.25, pad_px: int = 2) -> pd.DataFrame:
+                    min_visible: float = 0.25, pad_px: int = 2,
+                    units: dict | None = None) -> pd.DataFrame:
     """Split merged regions into the particle images they are made of.
 
     Parameters
@@ -498,6 +499,8 @@ def deblend_regions(seg: Segmentation, views, labels: np.ndarray, *,
         Least fraction of a disc's area not covered by the other discs.
     pad_px : int
         Growth of the region's bounding box for the fit, px.
+    units : dict, optional
+        :func:`region_units` of ``seg``, if already computed.
 
     Returns
     -------
@@ -513,7 +516,7 @@ def deblend_regions(seg: Segmentation, views, labels: np.ndarray, *,
     empty["deblended"] = pd.Series(dtype=bool)
     if not len(labels) or seg.labels is None or max_components < 2:
         return empty
-    units = region_units(seg)
+    units = units if units is not None else region_units(seg)
     # regions of similar size are fitted together (the patches are padded to the largest)
     bb = units["bbox"][labels - 1]
     size = (bb[:, 2] - bb[:, 0] + 1 + 2 * pad_px) * (bb[:, 3] - bb[:, 1] + 1 + 2 * pad_px)

@@ -31,6 +31,7 @@ Y with image rows, Z away from the camera; mm). The nominal focal plane is taken
 from __future__ import annotations
 
 import math
+import time
 import warnings
 from dataclasses import dataclass, field
 from typing import Any
@@ -45,7 +46,7 @@ from plenoptrack.errors import PlenoptrackError
 from plenoptrack.lightfield import Views, decode, perspective_views
 from plenoptrack.lightfield.decode import WhiteField
 from plenoptrack.locate.cluster import cluster_particle_images
-from plenoptrack.locate.deblend import deblend_candidates, deblend_regions
+from plenoptrack.locate.deblend import deblend_candidates, deblend_regions, region_units
 from plenoptrack.locate.shape import DEFAULT_METHOD as SHAPE_DEFAULT
 from plenoptrack.locate.shape import SHAPE_COLUMNS, measure_shapes
 from plenoptrack.mla.grid import MicrolensGrid
@@ -108,10 +109,10 @@ class LocateParams:
     max_rounds : int
         Most passes of the cluster / triangulate / add loop.
     deblend : bool
-        Once no more particles are found, re-measure the regions no particle explains
-        as unions of 1-3 discs (:mod:`plenoptrack.locate.deblend`) and run the loop again
-        with the pieces: particles that overlap a neighbour in every view are located
-        (False: the seed's behaviour).
+        Once no more particles are found, re-measure the regions that are not disc-like
+        as unions of 1-4 discs (:mod:`plenoptrack.locate.deblend`) and run the loop again
+        with the disc centres: particles that overlap a neighbour in every view are
+        located (False: the seed's behaviour).
     seed : int
         Random state of k-means.
     """
@@ -272,8 +273,6 @@ def confidence(n_views: np.ndarray, n_possible: int, d_mm: np.ndarray, z_mm: np.
 def locate_views(views: Views, model: LightFieldModel, *,
                  params: LocateParams | None = None) -> LocateResult:
     """:func:`locate` on perspective views already computed."""
-    import time
-
     params = params or LocateParams()
     params.validate()
     t0 = time.perf_counter()
@@ -319,11 +318,9 @@ def locate_views(views: Views, model: LightFieldModel, *,
     res = ctx.res
     # virtual particles of merged images first: a duplicate pair may be one of them and
     # the particle it hides
-    info["n_merged_ghosts_removed"] = _drop_merged_ghosts(
-        model, st.members, st.owner, st.tri, st.images, uv_views, cam, res, z_lo, z_hi,
-        n_v) if st.tri is not None else 0
-    info["n_duplicates_removed"] = _drop_duplicates(
-        st, ctx, float(cam._need("main_lens", "magnification")))
+    mag = float(cam._need("main_lens", "magnification"))
+    info["n_merged_ghosts_removed"] = _drop_merged_ghosts(st, ctx, mag)
+    info["n_duplicates_removed"] = _drop_duplicates(st, ctx, mag)
     if info["n_duplicates_removed"]:  # the survivor may take its double's images
         _attach_free(st, ctx, info)
     images, members, owner, tri = st.images, st.members, st.owner, st.tri
@@ -407,8 +404,6 @@ def _rounds(st: _State, ctx: _Context, info: dict, min_deblended: float = 0.0) -
     ``min_deblended``: least fraction of a new particle's images that must be deblended
     disc centres (the rounds after deblending: what the other free images could form
     the first rounds have found already; later clusters of them alone are fragments)."""
-    import time
-
     params, n_v = ctx.params, ctx.n_v
     for _round in range(params.max_rounds):
         free = np.flatnonzero(st.owner == -1)
@@ -456,7 +451,7 @@ def _rounds(st: _State, ctx: _Context, info: dict, min_deblended: float = 0.0) -
                 n_img, 1)
             st.dissolve(rows[(n_img > 0) & (frac < min_deblended)])
         # particles too weakly seen or outside the limits release their images
-        _drop(st.tri, st.members, st.owner, params.min_views, ctx.z_lo, ctx.z_hi)
+        _drop(st, ctx)
 
 
 def _deblend(st: _State, seg, views: Views, ctx: _Context, info: dict) -> int:
@@ -465,18 +460,17 @@ def _deblend(st: _State, seg, views: Views, ctx: _Context, info: dict) -> int:
     (taken from their particles, which are re-triangulated); the pieces join the pool
     and are first offered to the particles already located (Table 15), the rest go to
     the next rounds of clustering. Returns the number of pieces."""
-    import time
-
     params = ctx.params
     r_hi_px = params.radii_mm[1] / seg.mm_per_px
     t0 = time.perf_counter()
-    cand = deblend_candidates(seg, max_area_px=3 * np.pi * r_hi_px ** 2)
-    new = deblend_regions(seg, views, cand, radii_mm=params.radii_mm)
+    units = region_units(seg)
+    cand = deblend_candidates(seg, max_area_px=3 * np.pi * r_hi_px ** 2, units=units)
+    new = deblend_regions(seg, views, cand, radii_mm=params.radii_mm, units=units)
     info["t_deblend_fit_s"] = time.perf_counter() - t0
     info["n_deblend_candidates"] = len(cand)
     if not len(new):
         return 0
-    parent = seg.props.get("parent", np.arange(1, len(seg.props["area_px"]) + 1))
+    parent = units["parent"]
     split = np.flatnonzero(np.isin(parent[st.images["region"].to_numpy(np.int64) - 1],
                                    new["region"].to_numpy()))
     had = st.owner[split]
@@ -489,7 +483,7 @@ def _deblend(st: _State, seg, views: Views, ctx: _Context, info: dict) -> int:
         st.tri = _triangulate(ctx.model, st.members, st.st, ctx.uv_views, st.owner,
                               params.min_views, st.tri, rows=touched)
     _attach_free(st, ctx, info)
-    _drop(st.tri, st.members, st.owner, params.min_views, ctx.z_lo, ctx.z_hi)
+    _drop(st, ctx)
     return len(new)
 
 
@@ -598,8 +592,21 @@ def _add_missing(model, members, owner, tri, view_of, st_img, uv_views, radius, 
     return added, members, owner
 
 
-def _drop_merged_ghosts(model, members, owner, tri, images, uv_views, cam, res, z_lo, z_hi,
-                        n_v, fraction: float = 0.8, dup_fraction: float = 0.35) -> int:
+def _live_predictions(st: _State, ctx: _Context, magnification: float):
+    """Particles with a position and images, their predicted image centres in every view
+    ``(L, n_views, 2)`` (microlens plane, mm) and their median image radius there (mm)."""
+    live = np.flatnonzero((st.members >= 0).any(axis=1) & np.isfinite(st.tri.xyz[:, 0]))
+    rad = st.images["radius_mm"].to_numpy(float) * abs(magnification)
+    m = st.members[live]
+    r_p = np.nanmedian(np.where(m >= 0, rad[np.maximum(m, 0)], np.nan), axis=1)
+    pred = ctx.model.project(np.repeat(st.tri.xyz[live], ctx.n_v, axis=0),
+                             np.tile(ctx.uv_views, (len(live), 1))
+                             ).reshape(len(live), ctx.n_v, 2)
+    return live, pred, r_p, rad
+
+
+def _drop_merged_ghosts(st: _State, ctx: _Context, magnification: float,
+                        fraction: float = 0.8, dup_fraction: float = 0.35) -> int:
     """Remove particles made of merged images of other particles.
 
     Where the images of two particles touch in a view they form one region whose centroid
@@ -615,40 +622,36 @@ def _drop_merged_ghosts(model, members, owner, tri, images, uv_views, cam, res, 
     images overlapped so are dissolved (their images become unassigned). Returns the
     number removed.
     """
-    live = np.flatnonzero((members >= 0).any(axis=1) & np.isfinite(tri.xyz[:, 0]))
+    if st.tri is None:
+        return 0
+    live, pred, r_p, rad = _live_predictions(st, ctx, magnification)
     if len(live) < 2:
         return 0
-    mag = abs(float(cam._need("main_lens", "magnification")))
-    rad = images["radius_mm"].to_numpy(float) * mag  # image radius on the microlens plane
-    st = images[["s_mm", "t_mm"]].to_numpy(float)
-    deblended = images["deblended"].to_numpy(bool)
-    r_p = np.array([np.nanmedian(rad[members[p][members[p] >= 0]]) for p in live])
-    conf = confidence(tri.n_used[live], n_v, tri.d_mm[live], tri.xyz[live, 2],
-                      max(z_hi - z_lo, 1e-9), res.dz_mm)
-    pred = model.project(np.repeat(tri.xyz[live], n_v, axis=0),
-                         np.tile(uv_views, (len(live), 1))).reshape(len(live), n_v, 2)
+    tri = st.tri
+    st_img = st.st
+    deblended = st.images["deblended"].to_numpy(bool)
+    conf = confidence(tri.n_used[live], ctx.n_v, tri.d_mm[live], tri.xyz[live, 2],
+                      max(ctx.z_hi - ctx.z_lo, 1e-9), ctx.res.dz_mm)
     removed = 0
     order = np.argsort(np.nan_to_num(conf, nan=-1.0))  # least confident first
     alive = np.ones(len(live), dtype=bool)
     for a in order:
-        p = live[a]
-        imgs = members[p]
+        imgs = st.members[live[a]]
         have = np.flatnonzero(imgs >= 0)
         if not len(have):
             continue
         others = np.flatnonzero(alive & (np.arange(len(live)) != a) & (conf > conf[a]))
         if not len(others):
             continue
-        d = np.hypot(*(st[imgs[have]][None, :, :] - pred[others][:, have, :]).transpose(2, 0, 1))
+        d = np.hypot(*(st_img[imgs[have]][None, :, :] - pred[others][:, have, :]
+                       ).transpose(2, 0, 1))
         r_img = rad[imgs[have]][None, :]
         # a merged centroid lies within the other particle's image; a deblended disc
         # centre is a measurement of its own unless it coincides with the other's centre
         near = np.where(deblended[imgs[have]][None, :], d < dup_fraction * r_img,
                         d < r_p[others][:, None] + r_img)
-        overlapped = near.any(axis=0)
-        if overlapped.mean() > fraction:
-            owner[imgs[have]] = -1
-            members[p] = -1
+        if near.any(axis=0).mean() > fraction:
+            st.dissolve(live[a:a + 1])
             alive[a] = False
             removed += 1
     return removed
@@ -670,18 +673,12 @@ def _drop_duplicates(st: _State, ctx: _Context, magnification: float,
 
     if st.tri is None:
         return 0
-    live = np.flatnonzero((st.members >= 0).any(axis=1) & np.isfinite(st.tri.xyz[:, 0]))
+    live, pred, r_p, _ = _live_predictions(st, ctx, magnification)
     if len(live) < 2:
         return 0
-    rad = st.images["radius_mm"].to_numpy(float) * abs(magnification)
-    m = st.members[live]
-    r_p = np.nanmedian(np.where(m >= 0, rad[np.maximum(m, 0)], np.nan), axis=1)
-    n_v = ctx.n_v
-    pred = ctx.model.project(np.repeat(st.tri.xyz[live], n_v, axis=0),
-                             np.tile(ctx.uv_views, (len(live), 1))).reshape(len(live), n_v, 2)
     centre = np.nanmean(pred, axis=1)
     pairs = cKDTree(centre).query_pairs(2.0 * float(np.nanmax(r_p)))
-    n_views = (m >= 0).sum(axis=1)
+    n_views = (st.members[live] >= 0).sum(axis=1)
     gone = np.zeros(len(live), dtype=bool)
     for a, b in sorted(pairs):
         if gone[a] or gone[b]:
@@ -719,18 +716,16 @@ def _drop_inconsistent(st: _State, ctx: _Context, factor: float = 4.0,
     return len(bad)
 
 
-def _drop(tri, members, owner, min_views, z_lo, z_hi) -> np.ndarray:
+def _drop(st: _State, ctx: _Context) -> np.ndarray:
     """Dissolve particles seen in fewer than ``min_views`` views or outside the depth
     limits; their images become unassigned. Returns the dissolved rows."""
-    n = (members >= 0).sum(axis=1)
-    z = tri.xyz[:, 2] if tri is not None else np.full(len(members), np.nan)
-    span = z_hi - z_lo
-    out = (n > 0) & ((n < min_views) | ~np.isfinite(z) | (z < z_lo - 0.02 * span)
-                     | (z > z_hi + 0.02 * span))
+    n = (st.members >= 0).sum(axis=1)
+    z = st.tri.xyz[:, 2] if st.tri is not None else np.full(len(st.members), np.nan)
+    span = ctx.z_hi - ctx.z_lo
+    out = (n > 0) & ((n < ctx.params.min_views) | ~np.isfinite(z)
+                     | (z < ctx.z_lo - 0.02 * span) | (z > ctx.z_hi + 0.02 * span))
     rows = np.flatnonzero(out)
-    for p in rows:
-        owner[members[p][members[p] >= 0]] = -1
-        members[p] = -1
+    st.dissolve(rows)
     return rows
 
 
