@@ -16,9 +16,15 @@ timed). Both paths give the same particles.
 
 The machine is shared: run it on a quiet machine and read the fastest call.
 
+The allocator is configured as the command-line tool configures it
+(:func:`plenoptrack.runtime.retain_freed_memory`: freed memory is kept for the next
+frame); ``--default-malloc`` times glibc's defaults instead, under which every frame
+touches its ~2 GB of fresh pages again (on this VM, whose free pages are handed back to
+the host, that alone made the same segmentation take 0.8 or 1.8 s).
+
 Usage::
 
-    python benchmarks/bench_locate_speed.py [--reps 3] [--small]
+    python benchmarks/bench_locate_speed.py [--reps 3] [--small] [--default-malloc]
 """
 
 from __future__ import annotations
@@ -37,6 +43,7 @@ from plenoptrack.lightfield import perspective_views
 from plenoptrack.lightfield.decode import decode, decode_white
 from plenoptrack.locate.perspective import LocateParams, locate, locate_views
 from plenoptrack.mla.grid import MicrolensGrid
+from plenoptrack.runtime import retain_freed_memory
 
 CACHE = Path(os.environ.get("PLENOPTRACK_BENCH_CACHE", "/tmp/plenoptrack_bench_locate"))
 STAGES = ("t_segment_s", "t_cluster_s", "t_triangulate_s", "t_add_s", "t_deblend_s", "t_shape_s")
@@ -82,11 +89,15 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--small", action="store_true", help="the 1.7 MP rig, 40 spheres")
+    ap.add_argument("--default-malloc", action="store_true",
+                    help="time with glibc's default allocator settings")
     a = ap.parse_args()
+    retained = False if a.default_malloc else retain_freed_memory()
     grid, cal, white = _rig("rig1600" if a.small else "rig6600")
     img = _frame(grid, a.small)
     print(f"frame {img.shape[1]}x{img.shape[0]} px, calibration {cal.method}, "
-          f"{a.reps} timed calls per mode after one warm-up call")
+          f"{a.reps} timed calls per mode after one warm-up call; freed memory "
+          f"{'retained (as the CLI)' if retained else 'returned (glibc defaults)'}")
     wf = decode_white(white, grid)  # precomputed once for the sequence figure
     for cen in ("weighted", "binary"):
         params = LocateParams(centroid=cen)

@@ -49,7 +49,10 @@ def _show_warning(message, category, filename, lineno, file=None, line=None):  #
 
 def main(argv: list[str] | None = None) -> None:
     """Entry point of the console script; exits 2 with one line on bad input."""
+    from plenoptrack.runtime import retain_freed_memory
+
     warnings.showwarning = _show_warning
+    retain_freed_memory()  # frames of a batch reuse the memory of the previous one
     try:
         rv = app(args=argv, standalone_mode=False)
         sys.exit(rv if isinstance(rv, int) else 0)

@@ -257,9 +257,23 @@ def fit_discs(rc: np.ndarray, x: np.ndarray, w: np.ndarray, p0: np.ndarray, k: i
         ww, xx, rcc = (np.ascontiguousarray(a, dtype=np.float64) for a in (w, x, rc))
         npx = np.asarray(npx, dtype=np.int64)
     r_max = np.broadcast_to(np.asarray(r_max_px, float), (B,)).astype(np.float64)
+    # the threads take contiguous blocks of rows and the batches come sorted by size:
+    # fitted in a well-mixed order, every thread gets a similar share of the pixels
+    order = _mixed_order(B)
+    pm = np.ascontiguousarray(p[order])
     sse = np.zeros(B)
-    _lm_kernel(rcc, xx, ww, npx, rows, p, int(k), int(n_iter), r_max, sse)
-    return p, sse
+    _lm_kernel(rcc, xx, ww, npx, np.ascontiguousarray(rows[order]), pm, int(k), int(n_iter),
+               np.ascontiguousarray(r_max[order]), sse)
+    p[order] = pm
+    out = np.empty(B)
+    out[order] = sse
+    return p, out
+
+
+def _mixed_order(n: int) -> np.ndarray:
+    """A fixed permutation of ``range(n)`` that spreads neighbours apart (golden-ratio
+    sequence): any contiguous block of it samples the whole range evenly."""
+    return np.argsort(np.arange(n) * 0.6180339887498949 % 1.0, kind="stable")
 
 
 def region_units(seg: Segmentation) -> dict[str, np.ndarray]:

@@ -38,6 +38,7 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+from scipy.spatial import cKDTree
 
 from plenoptrack.calibration.fit import CalibrationFile
 from plenoptrack.calibration.model import LightFieldModel
@@ -549,8 +550,6 @@ def _triangulate(model, members, st_img, uv_views, owner, min_views, tri, rows):
 def _add_missing(model, members, owner, tri, view_of, st_img, uv_views, radius, res, z_lo,
                  z_hi, n_v):
     """Table 15: add unassigned images near the predicted (s, t) of missing views."""
-    from scipy.spatial import cKDTree
-
     p_all = len(members)
     free = np.flatnonzero(owner == -1)
     added: dict[int, list[int]] = {}
@@ -632,6 +631,24 @@ def _drop_merged_ghosts(st: _State, ctx: _Context, magnification: float,
     deblended = st.images["deblended"].to_numpy(bool)
     conf = confidence(tri.n_used[live], ctx.n_v, tri.d_mm[live], tri.xyz[live, 2],
                       max(ctx.z_hi - ctx.z_lo, 1e-9), ctx.res.dz_mm)
+    # only particles whose predicted images come near a's images can overlap them: with
+    # c the mean predicted centre, s the largest distance of a prediction from it and e
+    # the largest distance of one of a's images from its own prediction, a's image in a
+    # view is at least |c_a - c_b| - s_a - s_b - e_a from b's prediction there
+    m = st.members[live]
+    mine = np.where(m >= 0, st_img[np.maximum(m, 0)].transpose(2, 0, 1), np.nan)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN rows
+        centre = np.nanmean(pred, axis=1)
+        spread = np.nanmax(np.hypot(*(pred - centre[:, None, :]).transpose(2, 0, 1)), axis=1)
+        err = np.nanmax(np.hypot(*(mine - pred.transpose(2, 0, 1))), axis=1)
+        r_own = np.nanmax(np.where(m >= 0, rad[np.maximum(m, 0)], np.nan), axis=1)
+    usable = np.isfinite(centre).all(axis=1) & np.isfinite(spread)
+    centre = np.where(usable[:, None], centre, 0.0)
+    reach = (np.nan_to_num(spread) + np.nanmax(spread[usable], initial=0.0) + np.nan_to_num(err)
+             + np.nanmax(r_p[usable], initial=0.0) + np.nan_to_num(r_own))
+    tree = cKDTree(centre[usable])
+    u_idx = np.flatnonzero(usable)
     removed = 0
     order = np.argsort(np.nan_to_num(conf, nan=-1.0))  # least confident first
     alive = np.ones(len(live), dtype=bool)
@@ -640,7 +657,10 @@ def _drop_merged_ghosts(st: _State, ctx: _Context, magnification: float,
         have = np.flatnonzero(imgs >= 0)
         if not len(have):
             continue
-        others = np.flatnonzero(alive & (np.arange(len(live)) != a) & (conf > conf[a]))
+        near_a = (u_idx[tree.query_ball_point(centre[a], reach[a] * (1 + 1e-9) + 1e-12)]
+                  if usable[a] else np.arange(len(live)))
+        near_a = near_a[alive[near_a] & (near_a != a) & (conf[near_a] > conf[a])]
+        others = np.sort(near_a)
         if not len(others):
             continue
         d = np.hypot(*(st_img[imgs[have]][None, :, :] - pred[others][:, have, :]
@@ -669,8 +689,6 @@ def _drop_duplicates(st: _State, ctx: _Context, magnification: float,
     centroids) or when deblended pieces of one particle's images form a second cluster.
     The one seen in fewer views (then: the larger reprojection RMS) is dissolved.
     Returns the number dissolved."""
-    from scipy.spatial import cKDTree
-
     if st.tri is None:
         return 0
     live, pred, r_p, _ = _live_predictions(st, ctx, magnification)
