@@ -56,7 +56,7 @@ def _unpack(p: np.ndarray, k: int):
     return d[..., 0], d[..., 1], d[..., 2], d[..., 3], p[:, 4 * k], p[:, 4 * k + 1]
 
 
-@njit(cache=True, fastmath=_FASTMATH)
+@njit(cache=True, fastmath=_FASTMATH, inline="always")
 def _pixel(p, k, r, c, grad, jv, miss):  # pragma: no cover - numba
     """Model value at pixel (r, c); its gradient in ``jv`` when ``grad`` (``miss``: a
     work array of length ``3 k``: per disc ``1 - D``, distance, ``z``)."""
@@ -103,26 +103,39 @@ def _clamp1(p, k, lo, hi, r_max):  # pragma: no cover - numba
 
 
 @njit(cache=True, fastmath=_FASTMATH)
-def _normal(p, k, rc, x, w, n, A, g):  # pragma: no cover - numba
-    """Normal equations ``A = J^T J``, ``g = J^T r`` and the SSE at ``p``."""
+def _normal(p, k, rc, x, w, n, A, g, J):  # pragma: no cover - numba
+    """Normal equations ``A = J^T J``, ``g = J^T r`` and the SSE at ``p``.
+
+    The Jacobian rows go to the work array ``J`` (``Q x n``, ``Q = 4 k + 2``, row ``Q``
+    the residuals) first, then every product is one contiguous (vectorised) pass over
+    the pixels."""
     Q = 4 * k + 2
     jv = np.empty(Q)
     miss = np.empty(3 * k)
-    A[:] = 0.0
-    g[:] = 0.0
     sse = 0.0
     for i in range(n):
         if w[i] <= 0:
+            for a in range(Q + 1):
+                J[a, i] = 0.0
             continue
         res = _pixel(p, k, rc[i, 0], rc[i, 1], True, jv, miss) - x[i]
         sse += res * res
         for a in range(Q):
-            g[a] += jv[a] * res
-            for b in range(a + 1):
-                A[a, b] += jv[a] * jv[b]
+            J[a, i] = jv[a]
+        J[Q, i] = res
     for a in range(Q):
-        for b in range(a):
-            A[b, a] = A[a, b]
+        ja = J[a]
+        s = 0.0
+        for i in range(n):
+            s += ja[i] * J[Q, i]
+        g[a] = s
+        for b in range(a + 1):
+            jb = J[b]
+            s = 0.0
+            for i in range(n):
+                s += ja[i] * jb[i]
+            A[a, b] = s
+            A[b, a] = s
     return sse
 
 
@@ -150,7 +163,8 @@ def _lm_kernel(rc, x, w, npx, rows, P, k, n_iter, r_max, sse_out):  # pragma: no
         An = np.empty((Q, Q))
         gn = np.empty(Q)
         M = np.empty((Q, Q))
-        sse = _normal(p, k, rc[b], x[b], w[b], n, A, g)
+        J = np.empty((Q + 1, n))
+        sse = _normal(p, k, rc[b], x[b], w[b], n, A, g, J)
         lam = 1e-2
         for _ in range(n_iter):
             for a in range(Q):
@@ -168,7 +182,7 @@ def _lm_kernel(rc, x, w, npx, rows, P, k, n_iter, r_max, sse_out):  # pragma: no
             _clamp1(pn, k, lo, hi, r_max[j])
             # the trial point's normal equations in the same pass as its SSE (most
             # steps are accepted)
-            sn = _normal(pn, k, rc[b], x[b], w[b], n, An, gn)
+            sn = _normal(pn, k, rc[b], x[b], w[b], n, An, gn, J)
             if sn < sse:
                 rel = (sse - sn) / max(sse, 1e-300)
                 p = pn
