@@ -1,4 +1,4 @@
-"""Deblending of merged particle images: a region is fitted as the union of 1-4 discs.
+"""Deblending of merged particle images: a region is fitted as the union of 1-6 discs.
 
 Where the images of two or three particles overlap in a view, thresholding gives one
 region whose centroid lies between them; splitting along necks
@@ -491,7 +491,7 @@ def _centres_in_region(seg: Segmentation, units: dict, labels: np.ndarray, p: np
 
 
 def deblend_regions(seg: Segmentation, views, labels: np.ndarray, *,
-                    radii_mm: tuple[float, float] = (0.01, 2.0), max_components: int = 4,
+                    radii_mm: tuple[float, float] = (0.01, 2.0), max_components: int = 6,
                     gain: float = 0.3, noise_factor: float = 6.0,
                     min_visible: float = 0.25, pad_px: int = 2,
                     units: dict | None = None) -> pd.DataFrame:
@@ -511,7 +511,10 @@ def deblend_regions(seg: Segmentation, views, labels: np.ndarray, *,
         Accepted disc radius, object-space mm (as the segmentation's limits).
     max_components : int
         Most discs per region (2 or more; each further disc is tried only where the
-        previous number was accepted and still leaves more than the noise).
+        previous number was accepted and still leaves more than the noise). Default 6:
+        on the benchmark's dense 1.7 MP field a clump of five overlapping images was
+        left whole with 4; on the 29 MP frame of 500 spheres 52 regions reach 5 discs
+        and 29 reach 6, for 0.04 s.
     gain : float
         ``K + 1`` discs replace ``K`` when their residual sum of squares is below
         ``gain`` times that of ``K`` discs ...

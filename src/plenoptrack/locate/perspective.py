@@ -111,7 +111,7 @@ class LocateParams:
         Most passes of the cluster / triangulate / add loop.
     deblend : bool
         Once no more particles are found, re-measure the regions that are not disc-like
-        as unions of 1-4 discs (:mod:`plenoptrack.locate.deblend`) and run the loop again
+        as unions of 1-6 discs (:mod:`plenoptrack.locate.deblend`) and run the loop again
         with the disc centres: particles that overlap a neighbour in every view are
         located (False: the seed's behaviour).
     seed : int
@@ -649,8 +649,10 @@ def _drop_merged_ghosts(st: _State, ctx: _Context, magnification: float,
              + np.nanmax(r_p[usable], initial=0.0) + np.nan_to_num(r_own))
     tree = cKDTree(centre[usable])
     u_idx = np.flatnonzero(usable)
+    # a particle that does not reproject as one point yields to every one that does
+    prio = np.nan_to_num(conf, nan=-1.0) - np.where(_mixed(st, live), 1e9, 0.0)
     removed = 0
-    order = np.argsort(np.nan_to_num(conf, nan=-1.0))  # least confident first
+    order = np.argsort(prio)  # least confident first
     alive = np.ones(len(live), dtype=bool)
     for a in order:
         imgs = st.members[live[a]]
@@ -659,7 +661,7 @@ def _drop_merged_ghosts(st: _State, ctx: _Context, magnification: float,
             continue
         near_a = (u_idx[tree.query_ball_point(centre[a], reach[a] * (1 + 1e-9) + 1e-12)]
                   if usable[a] else np.arange(len(live)))
-        near_a = near_a[alive[near_a] & (near_a != a) & (conf[near_a] > conf[a])]
+        near_a = near_a[alive[near_a] & (near_a != a) & (prio[near_a] > prio[a])]
         others = np.sort(near_a)
         if not len(others):
             continue
@@ -697,6 +699,7 @@ def _drop_duplicates(st: _State, ctx: _Context, magnification: float,
     centre = np.nanmean(pred, axis=1)
     pairs = cKDTree(centre).query_pairs(2.0 * float(np.nanmax(r_p)))
     n_views = (st.members[live] >= 0).sum(axis=1)
+    single = ~_mixed(st, live)
     gone = np.zeros(len(live), dtype=bool)
     for a, b in sorted(pairs):
         if gone[a] or gone[b]:
@@ -704,12 +707,25 @@ def _drop_duplicates(st: _State, ctx: _Context, magnification: float,
         d = np.nanmedian(np.hypot(*(pred[a] - pred[b]).T))
         if not d < max(fraction * min(r_p[a], r_p[b]), floor_px * ctx.step_mm):
             continue
-        ka = (n_views[a], -st.tri.rms[live[a]])
-        kb = (n_views[b], -st.tri.rms[live[b]])
+        ka = (single[a], n_views[a], -st.tri.rms[live[a]])
+        kb = (single[b], n_views[b], -st.tri.rms[live[b]])
         weak = b if ka >= kb else a
         gone[weak] = True
         st.dissolve(live[weak:weak + 1])
     return int(gone.sum())
+
+
+def _mixed(st: _State, live: np.ndarray, factor: float = 2.0) -> np.ndarray:
+    """Which particles ``live`` reproject worse than ``factor`` times the median RMS of
+    them all: in a dense field, typically a particle made of the merged images of two
+    near one line of sight, whose centres mix both (true particles stay within about
+    that; see :func:`_drop_inconsistent`). The tests for virtual particles and
+    duplicates let such a particle yield to a consistent one that shares its images."""
+    rms = st.tri.rms[live]
+    ok = np.isfinite(rms)
+    if ok.sum() < 3:
+        return np.zeros(len(live), dtype=bool)
+    return ok & (rms > factor * float(np.median(rms[ok])))
 
 
 def _drop_inconsistent(st: _State, ctx: _Context, factor: float = 4.0,
