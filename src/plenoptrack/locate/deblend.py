@@ -493,7 +493,7 @@ def _centres_in_region(seg: Segmentation, units: dict, labels: np.ndarray, p: np
 def deblend_regions(seg: Segmentation, views, labels: np.ndarray, *,
                     radii_mm: tuple[float, float] = (0.01, 2.0), max_components: int = 6,
                     gain: float = 0.3, noise_factor: float = 6.0,
-                    min_visible: float = 0.25, pad_px: int = 2,
+                    min_visible: float = 0.25, min_radius_px: float = 1.5, pad_px: int = 2,
                     units: dict | None = None) -> pd.DataFrame:
     """Split merged regions into the particle images they are made of.
 
@@ -528,6 +528,11 @@ def deblend_regions(seg: Segmentation, views, labels: np.ndarray, *,
         87 % of the pairs that reach the fit.
     min_visible : float
         Least fraction of a disc's area not covered by the other discs.
+    min_radius_px : float
+        Least radius of a disc, view px (and at least the lower limit of ``radii_mm``):
+        a smaller disc is not resolved by the view's pixels, and where the images are
+        that small (low magnification, one pixel per microlens) the fits otherwise cut
+        single images into 4-6 sub-pixel discs.
     pad_px : int
         Growth of the region's bounding box for the fit, px.
     units : dict, optional
@@ -556,7 +561,7 @@ def deblend_regions(seg: Segmentation, views, labels: np.ndarray, *,
     parts = []
     for chunk in _chunks(labels, size, _CHUNK_PIXELS):
         found = _deblend_chunk(seg, units, views, chunk, radii_mm, max_components,
-                               gain, noise_factor, min_visible, pad_px)
+                               gain, noise_factor, min_visible, min_radius_px, pad_px)
         if found is not None:
             parts.append(found)
     if not parts:
@@ -603,13 +608,13 @@ def _piece_init(seg: Segmentation, units: dict, labels: np.ndarray, k: int,
 
 
 def _deblend_chunk(seg, units, views, labels, radii_mm, max_components, gain, noise_factor,
-                   min_visible, pad_px) -> pd.DataFrame | None:
+                   min_visible, min_radius_px, pad_px) -> pd.DataFrame | None:
     labels, data = _gather(seg, units, labels, pad_px)
     if data is None:
         return None
     rc, x, w, npx = data
     mm_px = float(seg.mm_per_px)
-    r_lim = (radii_mm[0] / mm_px, radii_mm[1] / mm_px)
+    r_lim = (max(radii_mm[0] / mm_px, min_radius_px), radii_mm[1] / mm_px)
     i = labels - 1
     view = units["view"][i]
     n_eff = w.sum(axis=1)
