@@ -369,10 +369,11 @@ class _State:
         self.view_of = self.images["view"].to_numpy(np.int64)
         self.st = self.images[["s_mm", "t_mm"]].to_numpy(float).reshape(-1, 2)
 
-    def dissolve(self, rows: np.ndarray) -> None:
-        """Dissolve particles ``rows``: their images become free."""
+    def dissolve(self, rows: np.ndarray, retire: bool = False) -> None:
+        """Dissolve particles ``rows``: their images become free (``retire``: retired,
+        as measurements of no single particle)."""
         m = self.members[rows]
-        self.owner[m[m >= 0]] = -1
+        self.owner[m[m >= 0]] = -2 if retire else -1
         self.members[rows] = -1
 
     def extend(self, new: pd.DataFrame) -> None:
@@ -568,21 +569,31 @@ def _add_missing(model, members, owner, tri, view_of, st_img, uv_views, radius, 
         return added, members, owner
     pred = model.project(tri.xyz[order[li]], uv_views[vi])
     lim = np.maximum(radius, 6 * np.nan_to_num(tri.rms[order[li]], nan=0.0))
-    taken = np.zeros(len(owner), dtype=bool)
-    # per view, all predictions at once; conflicts go to the more confident particle
-    # (``li`` follows ``order``, i.e. decreasing confidence)
+    # per view, all predictions at once. An image is added to a particle only when no
+    # other particle is nearer to it in that view (by its prediction there, or by the
+    # image it holds there): otherwise it is the other's image, or the merged image of
+    # both, and measures neither (a particle's reach grows with its RMS, and merged
+    # images taken so pull it further off)
     for v in np.unique(vi):
         fv = free[view_of[free] == v]
         if not len(fv):
             continue
         sel = np.flatnonzero(vi == v)
         d, k = cKDTree(st_img[fv]).query(pred[sel], k=1)
-        for n in sel[d <= lim[sel]]:
-            img = int(fv[k[np.searchsorted(sel, n)]])
-            if taken[img]:
-                continue
+        hit = d <= lim[sel]
+        if not hit.any():
+            continue
+        held = np.flatnonzero(members[:, v] >= 0)
+        pos = np.concatenate([pred[sel], st_img[members[held, v]]])
+        who = np.concatenate([order[li[sel]], held])
+        near_d, near_k = cKDTree(pos).query(st_img[fv[k[hit]]], k=1)
+        for n, kk, nd, nk in zip(sel[hit], k[hit], near_d, near_k, strict=True):
             p = int(order[li[n]])
-            taken[img] = True
+            if who[nk] != p and nd < d[np.searchsorted(sel, n)]:
+                continue
+            img = int(fv[kk])
+            if owner[img] != -1:  # taken by a more confident particle
+                continue
             members[p, v] = img
             owner[img] = p
             added.setdefault(p, []).append(img)
@@ -649,8 +660,7 @@ def _drop_merged_ghosts(st: _State, ctx: _Context, magnification: float,
              + np.nanmax(r_p[usable], initial=0.0) + np.nan_to_num(r_own))
     tree = cKDTree(centre[usable])
     u_idx = np.flatnonzero(usable)
-    # a particle that does not reproject as one point yields to every one that does
-    prio = np.nan_to_num(conf, nan=-1.0) - np.where(_mixed(st, live), 1e9, 0.0)
+    prio = np.nan_to_num(conf, nan=-1.0)
     removed = 0
     order = np.argsort(prio)  # least confident first
     alive = np.ones(len(live), dtype=bool)
@@ -670,7 +680,10 @@ def _drop_merged_ghosts(st: _State, ctx: _Context, magnification: float,
         r_img = rad[imgs[have]][None, :]
         # a merged centroid lies within the other particle's image; a deblended disc
         # centre is a measurement of its own unless it coincides with the other's centre
-        near = np.where(deblended[imgs[have]][None, :], d < dup_fraction * r_img,
+        # ... and where the other particle holds an image of that view too (else the
+        # disc is the only measurement there, not a second one)
+        seen = st.members[live[others]][:, have] >= 0
+        near = np.where(deblended[imgs[have]][None, :], (d < dup_fraction * r_img) & seen,
                         d < r_p[others][:, None] + r_img)
         if near.any(axis=0).mean() > fraction:
             st.dissolve(live[a:a + 1])
@@ -680,7 +693,8 @@ def _drop_merged_ghosts(st: _State, ctx: _Context, magnification: float,
 
 
 def _drop_duplicates(st: _State, ctx: _Context, magnification: float,
-                     fraction: float = 0.35, floor_px: float = 0.75) -> int:
+                     fraction: float = 0.35, floor_px: float = 0.75,
+                     rms_factor: float = 1.5) -> int:
     """Dissolve particles that are another particle measured twice.
 
     Two particles whose predicted images nearly coincide (the median over the views of
@@ -699,7 +713,7 @@ def _drop_duplicates(st: _State, ctx: _Context, magnification: float,
     centre = np.nanmean(pred, axis=1)
     pairs = cKDTree(centre).query_pairs(2.0 * float(np.nanmax(r_p)))
     n_views = (st.members[live] >= 0).sum(axis=1)
-    single = ~_mixed(st, live)
+    rms = st.tri.rms[live]
     gone = np.zeros(len(live), dtype=bool)
     for a, b in sorted(pairs):
         if gone[a] or gone[b]:
@@ -707,25 +721,16 @@ def _drop_duplicates(st: _State, ctx: _Context, magnification: float,
         d = np.nanmedian(np.hypot(*(pred[a] - pred[b]).T))
         if not d < max(fraction * min(r_p[a], r_p[b]), floor_px * ctx.step_mm):
             continue
-        ka = (single[a], n_views[a], -st.tri.rms[live[a]])
-        kb = (single[b], n_views[b], -st.tri.rms[live[b]])
-        weak = b if ka >= kb else a
+        mixed = max(rms[a], rms[b]) > rms_factor * min(rms[a], rms[b])
+        if mixed:
+            weak = a if rms[a] > rms[b] else b
+        else:
+            weak = b if (n_views[a], -rms[a]) >= (n_views[b], -rms[b]) else a
         gone[weak] = True
-        st.dissolve(live[weak:weak + 1])
+        # the images of the one that is not one point are merged images of two
+        # particles (discs fitted over both): retired, not offered to the survivor
+        st.dissolve(live[weak:weak + 1], retire=mixed)
     return int(gone.sum())
-
-
-def _mixed(st: _State, live: np.ndarray, factor: float = 2.0) -> np.ndarray:
-    """Which particles ``live`` reproject worse than ``factor`` times the median RMS of
-    them all: in a dense field, typically a particle made of the merged images of two
-    near one line of sight, whose centres mix both (true particles stay within about
-    that; see :func:`_drop_inconsistent`). The tests for virtual particles and
-    duplicates let such a particle yield to a consistent one that shares its images."""
-    rms = st.tri.rms[live]
-    ok = np.isfinite(rms)
-    if ok.sum() < 3:
-        return np.zeros(len(live), dtype=bool)
-    return ok & (rms > factor * float(np.median(rms[ok])))
 
 
 def _drop_inconsistent(st: _State, ctx: _Context, factor: float = 4.0,
