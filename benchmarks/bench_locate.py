@@ -15,6 +15,9 @@ frame at 4 rays per pixel). The background is decoded once for the sequence
 (:func:`decode_white`, not timed); the time is per frame: decoding + location. The rig is
 calibrated once (many minutes) and cached under ``/tmp/plenoptrack_bench_locate/rig6600``.
 
+Freed memory is kept for the next frame, as the command-line tool does
+(:func:`plenoptrack.runtime.retain_freed_memory`).
+
 Usage::
 
     python benchmarks/bench_locate.py [--seeds 1 2 3] [--skip-large]
@@ -38,6 +41,7 @@ from plenoptrack.lightfield import decode, perspective_views
 from plenoptrack.lightfield.decode import decode_white
 from plenoptrack.locate.perspective import LocateParams, locate
 from plenoptrack.mla.grid import MicrolensGrid
+from plenoptrack.runtime import retain_freed_memory
 from plenoptrack.simulate import (
     SphereField,
     random_spheres,
@@ -225,6 +229,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3])
     ap.add_argument("--skip-large", action="store_true", help="skip the 29 MP timing")
     a = ap.parse_args()
+    retain_freed_memory()
     part1(a.seeds)
     if not a.skip_large:
         part2(a.seeds)

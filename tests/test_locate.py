@@ -215,6 +215,33 @@ def test_merged_in_every_view(rig, resolution):
     assert accurate <= 2, s0.errors
 
 
+def test_pair_on_one_line_of_sight_next_to_a_third(rig, resolution):
+    """Two equal spheres 4.3 mm apart in depth and 0.11 mm apart across (images 0.02-0.4
+    of their radii sum apart in every view, crossing within the aperture) beside a third
+    whose images touch theirs: where the pair is 3.4 px or more apart the deblending
+    measures both discs, elsewhere one disc over both, whose centres make a mixed
+    particle at an intermediate depth. It must not survive at the expense of the two
+    true ones (it did: the clean particles were removed as its virtual copy and its
+    duplicate, and one particle 0.8 dz off was reported); every sphere is found within
+    0.25 dz (the two of the pair from the views at one side of the aperture, where their
+    images separate: up to 0.2 dz measured). Two such groups, far apart, in one frame
+    (the configuration comes from the benchmark's dense field)."""
+    model = rig.calibration.model
+    rows = []
+    for ox, oy in ((2.0, -2.3), (0.0, -1.1)):
+        rows += [(-2.104 + ox, 2.496 + oy, 1.800, 0.97), (-2.188 + ox, 2.420 + oy, -2.534, 0.91),
+                 (-1.465 + ox, 2.111 + oy, 4.564, 0.97)]
+    truth = pd.DataFrame(rows, columns=["x_mm", "y_mm", "z_mm", "diameter_mm"])
+    img = rig.render(SphereField(truth), rays_per_pixel=16, seed=13).image
+    views = perspective_views(decode(img, rig.grid, white=rig.white))
+    clean = clean_views(truth, model, views.uv_mm, magnification=rig.camera.main_lens.magnification)
+    assert (clean == 0).all(), clean
+    res = locate(img, rig.grid, rig.calibration, background=rig.white)
+    s = score_particles(res.particles, truth)
+    assert s.n_matched == 6 and s.ghosts == 0, (res.particles, s.errors)
+    assert np.abs(s.errors["dz_mm"]).max() <= 0.25 * resolution.dz_mm, s.errors
+
+
 # --------------------------------------------------------------------------- empty scene
 
 

@@ -256,41 +256,77 @@ def _kmeanspp_seeds(X: np.ndarray, k: int, seed: int) -> np.ndarray:
     random_state=seed)`` (unit weights), ``X`` (n, d) centred as its ``fit`` centres
     the data.
 
-    The steps of its ``_kmeans_plusplus`` with the same draws from ``RandomState(seed)``
-    and the same array operations (the same BLAS products: candidates of equal potential,
-    e.g. the two points of a pair, are told apart by their rounding), without its
-    per-centre input checks, which cost more than the arithmetic for the small tiles
-    here."""
-    xx = np.einsum("ij,ij->i", X, X)  # sklearn row_norms(X, squared=True)
+    The steps of its ``_kmeans_plusplus`` (greedy, ``2 + log k`` candidates per centre)
+    with the same draws from ``RandomState(seed)``, compiled (:func:`_kmeanspp_kernel`):
+    the per-centre NumPy calls cost more than the arithmetic for the small tiles here.
+    The distances are summed in another order than its BLAS products, so a choice
+    between candidates of equal potential up to rounding may differ; candidates at the
+    same coordinates (duplicated points) are told apart as it does, by their order."""
     n = len(X)
-    sw = np.ones(n)
     trials = 2 + int(np.log(k))
     rs = np.random.RandomState(seed)
-    first = rs.choice(n, p=sw / sw.sum())
+    first = rs.choice(n, p=np.full(n, 1.0 / n))
+    u = rs.uniform(size=(max(k - 1, 0), trials))
+    xx = np.einsum("ij,ij->i", X, X)  # sklearn row_norms(X, squared=True)
+    return _kmeanspp_kernel(np.ascontiguousarray(X, dtype=np.float64), xx, int(first), u,
+                            int(k))
+
+
+@njit(cache=True)
+def _kmeanspp_kernel(X, xx, first, u, k):  # pragma: no cover - numba
+    """Greedy k-means++ seeding (see :func:`_kmeanspp_seeds`); ``u[c - 1]``: the uniform
+    draws for centre ``c``."""
+    n, dim = X.shape
+    trials = u.shape[1]
     idx = np.empty(k, dtype=np.int64)
     idx[0] = first
-    c0 = X[first, np.newaxis]
-    closest = -2 * (c0 @ X.T)
-    closest += np.einsum("ij,ij->i", c0, c0)[:, None]
-    closest += xx[None, :]
-    np.maximum(closest, 0, out=closest)
-    pot = closest @ sw
-    sw_col = sw.reshape(-1, 1)
-    last = closest.size - 1
+    closest = np.empty(n)
+    cc = 0.0
+    for j in range(dim):
+        cc += X[first, j] * X[first, j]
+    pot = 0.0
+    for i in range(n):
+        dot = 0.0
+        for j in range(dim):
+            dot += X[first, j] * X[i, j]
+        v = -2.0 * dot + cc + xx[i]
+        closest[i] = v if v > 0.0 else 0.0
+        pot += closest[i]
+    cum = np.empty(n)
+    dist = np.empty((trials, n))
+    cand = np.empty(trials, dtype=np.int64)
     for c in range(1, k):
-        rand_vals = rs.uniform(size=trials) * pot
-        cand = np.searchsorted(np.cumsum(sw * closest), rand_vals)
-        np.minimum(cand, last, out=cand)
-        xc = X[cand]
-        dist = -2 * (xc @ X.T)
-        dist += np.einsum("ij,ij->i", xc, xc)[:, None]
-        dist += xx[None, :]
-        np.maximum(dist, 0, out=dist)
-        np.minimum(closest, dist, out=dist)
-        cpot = dist @ sw_col
-        best = cpot.argmin()
-        pot = cpot[best]
-        closest = dist[best]
+        s = 0.0
+        for i in range(n):
+            s += closest[i]
+            cum[i] = s
+        for t in range(trials):
+            cand[t] = min(np.searchsorted(cum, u[c - 1, t] * pot), n - 1)
+        best = 0
+        best_pot = np.inf
+        for t in range(trials):
+            q = cand[t]
+            cq = 0.0
+            for j in range(dim):
+                cq += X[q, j] * X[q, j]
+            cp = 0.0
+            for i in range(n):
+                dot = 0.0
+                for j in range(dim):
+                    dot += X[q, j] * X[i, j]
+                v = -2.0 * dot + cq + xx[i]
+                if v < 0.0:
+                    v = 0.0
+                if closest[i] < v:
+                    v = closest[i]
+                dist[t, i] = v
+                cp += v
+            if cp < best_pot:
+                best_pot = cp
+                best = t
+        pot = best_pot
+        for i in range(n):
+            closest[i] = dist[best, i]
         idx[c] = cand[best]
     return idx
 
@@ -312,7 +348,8 @@ def _kmeans(P: np.ndarray, k: int, seed: int, n_init: int, max_iter: int) -> np.
     For ``n_init = 1`` the same computation is done here step by step as its ``fit`` does
     it (centring, tolerance, the k-means++ seeding of :func:`_kmeanspp_seeds`, one
     single-threaded Lloyd run), without the per-call validation, which for the hundreds
-    of small runs of a frame cost more than the clustering."""
+    of small runs of a frame cost more than the clustering. The labels are scikit-learn's
+    but where rounding decides between candidate seeds (:func:`_kmeanspp_seeds`)."""
     if k >= len(P):
         return np.arange(len(P), dtype=np.int64)
     if k <= 1:
