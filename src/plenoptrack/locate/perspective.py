@@ -536,7 +536,13 @@ def _triangulate(model, members, st_img, uv_views, owner, min_views, tri, rows):
     mask = m >= 0
     st = np.where(mask[..., None], st_img[np.maximum(m, 0)], np.nan)
     uv = np.broadcast_to(uv_views, (len(rows), n_v, 2)).copy()
-    b = model.triangulate_many(uv, st, mask, min_views=min(min_views, 3))
+    # a particle triangulated before (it gained or lost a few images) starts from where
+    # it was; a new one from the model's depth search
+    x0 = tri.xyz[rows].copy()
+    cold = ~np.isfinite(x0).all(axis=1)
+    if cold.any():
+        x0[cold] = model.initial_guess(uv[cold], st[cold], mask[cold])
+    b = model.triangulate_many(uv, st, mask, x0=x0, min_views=min(min_views, 3))
     dropped = mask & ~b.used
     rel = m[dropped]
     owner[rel] = -1
