@@ -141,3 +141,41 @@ def test_decode_with_white_decoded_once(tmp_path):
     assert got.meta["white_reference"] == ref.meta["white_reference"]
     with pytest.raises(PlenoptrackError, match="another grid"):
         decode(raw, grid, white=wf, samples1d=7)
+
+
+def test_compiled_shape_measurement_matches_reference():
+    """The compiled in-plane measurement (``shape._measure_kernel``) gives the values of
+    the NumPy / scikit-image reference (``shape._measure_one``) on refocused-like patches:
+    dark and bright discs and ellipses of 2-17 px radius, noise, missing pixels, a
+    neighbour's shadow, pixels cut off as a neighbour's, flat and low-contrast patches
+    (no particle), both area estimators; the orientation modulo 180 deg (a symmetric
+    region's +-90 deg is decided by rounding)."""
+    from plenoptrack.locate import shape
+
+    rng = np.random.default_rng(5)
+    for i in range(160):
+        n = int(rng.integers(8, 30))
+        yy, xx = np.mgrid[-n:n + 1, -n:n + 1].astype(float)
+        r = rng.uniform(2.0, 0.6 * n)
+        depth = 0.8 if i % 13 else 0.01  # low contrast: not a particle
+        dist = np.hypot(yy - rng.normal(), (xx - rng.normal()) * rng.uniform(0.6, 1.0))
+        img = 1.0 - depth / (1.0 + np.exp(-(r - dist) / 0.7))
+        if i % 5 == 0:  # a neighbour's shadow
+            img *= 1.0 - 0.8 / (1.0 + np.exp(-(r - np.hypot(yy - 1.5 * r, xx)) / 0.7))
+        img += rng.normal(0.0, rng.uniform(0.005, 0.1), img.shape)
+        if i % 17 == 0:
+            img[:] = 1.0  # flat
+        if i % 3 == 0:
+            img[rng.random(img.shape) < 0.05] = np.nan
+        foreign = np.hypot(yy - 1.6 * r, xx) < np.hypot(yy, xx) if i % 7 == 0 else None
+        dark = bool(i % 11)
+        patch = (img if dark else 2.0 - img).astype(np.float32)
+        method = "contrast" if i % 4 else "otsu"
+        ref = shape._measure_one(patch, 0.05, dark, method, foreign)
+        got = shape._measure_fast(patch, 0.05, dark, method, foreign)
+        assert np.array_equal(np.isnan(ref), np.isnan(got)), i
+        if np.isnan(ref).all():
+            continue
+        np.testing.assert_allclose(got[:5], ref[:5], rtol=1e-5, atol=1e-9, err_msg=str(i))
+        turn = (got[5] - ref[5] + 90.0) % 180.0 - 90.0
+        assert abs(turn) < 1e-6, (i, got[5], ref[5])

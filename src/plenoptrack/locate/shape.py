@@ -17,8 +17,10 @@ aperture point is affine, and to third order for a smooth polynomial calibration
 cost is ``9 P V`` model evaluations plus one compiled pass over the patch pixels.
 
 The patch is segmented with Otsu's threshold (seed) and the connected region at the
-particle's position is measured with :func:`skimage.measure.regionprops`. Two area
-estimators:
+particle's position is measured with the definitions of :func:`skimage.measure.regionprops`
+(compiled, :func:`_measure_kernel`; the NumPy / scikit-image steps of :func:`_measure_one`
+are the reference it is tested against, and the fallback where the particle's position
+misses the region). Two area estimators:
 
 ``"otsu"``
     The seed's: pixel count of the thresholded region times ``h**2``. The refocused image
@@ -397,6 +399,229 @@ def _measure_one(patch: np.ndarray, h: float, dark: bool, method: str,
     return np.array([area, diameter, major, minor, ecc, orient])
 
 
+@njit(cache=True)
+def _otsu(vals):  # pragma: no cover - numba
+    """Otsu's threshold of ``vals`` on a 256-bin histogram over their range (as
+    :func:`skimage.filters.threshold_otsu`: the centre of the bin that maximises the
+    between-class variance)."""
+    nb = 256
+    lo = vals.min()
+    hi = vals.max()
+    counts = np.zeros(nb)
+    scale = nb / (hi - lo)
+    for v in vals:
+        i = int((v - lo) * scale)
+        counts[min(max(i, 0), nb - 1)] += 1.0
+    width = (hi - lo) / nb
+    centres = lo + (np.arange(nb) + 0.5) * width
+    w1 = np.cumsum(counts)
+    s1 = np.cumsum(counts * centres)
+    best = -1.0
+    idx = 0
+    tot_w = w1[-1]
+    tot_s = s1[-1]
+    for i in range(nb - 1):
+        w2 = tot_w - w1[i]
+        m1 = s1[i] / w1[i]
+        m2 = (tot_s - s1[i]) / w2
+        var = w1[i] * w2 * (m1 - m2) ** 2
+        if var > best:
+            best = var
+            idx = i
+    return centres[idx]
+
+
+@njit(cache=True)
+def _dilate_l1(mask, radius):  # pragma: no cover - numba
+    """``scipy.ndimage.binary_dilation(mask, iterations=radius)`` (the cross structure
+    iterated: every pixel within L1 distance ``radius`` of a set pixel)."""
+    n_r, n_c = mask.shape
+    out = np.zeros_like(mask)
+    for r in range(n_r):
+        for c in range(n_c):
+            if not mask[r, c]:
+                continue
+            for dr in range(-radius, radius + 1):
+                rr = r + dr
+                if rr < 0 or rr >= n_r:
+                    continue
+                rem = radius - abs(dr)
+                for dc in range(-rem, rem + 1):
+                    cc = c + dc
+                    if 0 <= cc < n_c:
+                        out[rr, cc] = True
+    return out
+
+
+@njit(cache=True)
+def _measure_kernel(patch, foreign, h, dark, contrast, margin, min_sigma, min_contrast,
+                    out):  # pragma: no cover - numba
+    """:func:`_measure_one` compiled. Writes ``out`` (area, diameter, major, minor,
+    eccentricity, skimage orientation in rad) and returns 0 (measured), 1 (not a
+    particle: NaN) or 2 (the centre pixel is not in the thresholded region: the caller
+    measures it with :func:`_measure_one`, which looks for the nearest region)."""
+    n = patch.shape[0]
+    fin = np.zeros((n, n), dtype=np.bool_)
+    nf = 0
+    for r in range(n):
+        for c in range(n):
+            if np.isfinite(patch[r, c]):
+                fin[r, c] = True
+                nf += 1
+    if nf < 9:
+        return 1
+    vals = np.empty(nf)
+    q = 0
+    for r in range(n):
+        for c in range(n):
+            if fin[r, c]:
+                vals[q] = patch[r, c]
+                q += 1
+    lo, hi = vals.min(), vals.max()
+    if hi - lo <= 1e-6 * max(abs(hi), 1e-12):
+        return 1
+    thr = _otsu(vals)
+    binary = np.zeros((n, n), dtype=np.bool_)
+    for r in range(n):
+        for c in range(n):
+            if fin[r, c] and not foreign[r, c]:
+                v = patch[r, c]
+                binary[r, c] = v < thr if dark else v > thr
+    k = n // 2
+    if not binary[k, k]:
+        return 2
+    # the 8-connected region at the centre
+    region = np.zeros((n, n), dtype=np.bool_)
+    stack = np.empty(n * n, dtype=np.int64)
+    stack[0] = k * n + k
+    region[k, k] = True
+    top = 1
+    while top > 0:
+        top -= 1
+        r, c = divmod(stack[top], n)
+        for dr in (-1, 0, 1):
+            for dc in (-1, 0, 1):
+                rr, cc = r + dr, c + dc
+                if 0 <= rr < n and 0 <= cc < n and binary[rr, cc] and not region[rr, cc]:
+                    region[rr, cc] = True
+                    stack[top] = rr * n + cc
+                    top += 1
+    grown = _dilate_l1(binary, margin)
+    nb = 0
+    for r in range(n):
+        for c in range(n):
+            if fin[r, c] and not grown[r, c]:
+                nb += 1
+    use_grown = nb >= 5
+    if not use_grown:
+        nb = 0
+        for r in range(n):
+            for c in range(n):
+                if fin[r, c] and not binary[r, c]:
+                    nb += 1
+        if nb < 3:
+            return 1
+    back = np.empty(nb)
+    q = 0
+    for r in range(n):
+        for c in range(n):
+            if fin[r, c] and not (grown[r, c] if use_grown else binary[r, c]):
+                back[q] = patch[r, c]
+                q += 1
+    bg = np.median(back)
+    sigma = 1.4826 * np.median(np.abs(back - bg))
+    extreme = np.inf if dark else -np.inf
+    cnt = 0
+    sr = 0.0
+    sc = 0.0
+    for r in range(n):
+        for c in range(n):
+            if region[r, c]:
+                v = patch[r, c]
+                extreme = min(extreme, v) if dark else max(extreme, v)
+                cnt += 1
+                sr += r
+                sc += c
+    depth = bg - extreme if dark else extreme - bg
+    if not depth > max(min_sigma * sigma, min_contrast * abs(bg)):
+        return 1
+    mr, mc = sr / cnt, sc / cnt
+    a = 0.0
+    b = 0.0
+    cq = 0.0
+    for r in range(n):
+        for c in range(n):
+            if region[r, c]:
+                dr, dc = r - mr, c - mc
+                a += dc * dc
+                b += dr * dc
+                cq += dr * dr
+    a, b, cq = a / cnt, -(b / cnt), cq / cnt  # b = -0.0 for a symmetric region, as there
+    tr, disc = 0.5 * (a + cq), np.sqrt(0.25 * (a - cq) ** 2 + b * b)
+    l1, l2 = tr + disc, max(tr - disc, 0.0)
+    ecc = np.sqrt(1.0 - l2 / l1) if l1 > 0 else 0.0
+    if a - cq == 0:
+        orient = np.pi / 4 if b < 0 else -np.pi / 4
+    else:
+        orient = 0.5 * np.arctan2(-2.0 * b, cq - a)
+    major, minor = 4.0 * np.sqrt(l1) * h, 4.0 * np.sqrt(l2) * h
+    if not contrast:
+        area = cnt * h * h
+    else:
+        rest = np.zeros((n, n), dtype=np.bool_)
+        for r in range(n):
+            for c in range(n):
+                rest[r, c] = binary[r, c] and not region[r, c]
+        others = _dilate_l1(rest, 1)
+        near = _dilate_l1(region, margin)
+        if dark:
+            if not bg > 0:
+                return 1
+        elif not extreme > bg:
+            return 1
+        tot = 0.0
+        for r in range(n):
+            for c in range(n):
+                if near[r, c] and not others[r, c] and fin[r, c] and not foreign[r, c]:
+                    v = patch[r, c]
+                    tot += 1.0 - v / bg if dark else (v - bg) / (extreme - bg)
+        area = tot * h * h
+        if not area > 0:
+            return 1
+        ell = 0.25 * np.pi * major * minor
+        if ell > 0:
+            f = np.sqrt(area / ell)
+            major, minor = major * f, minor * f
+        else:  # one-pixel-wide region: axes from the area alone
+            major = minor = np.sqrt(4.0 * area / np.pi)
+    out[0] = area
+    out[1] = np.sqrt(4.0 * area / np.pi)
+    out[2] = major
+    out[3] = minor
+    out[4] = ecc
+    out[5] = orient
+    return 0
+
+
+def _measure_fast(patch: np.ndarray, h: float, dark: bool, method: str,
+                  foreign: np.ndarray | None = None) -> np.ndarray:
+    """:func:`_measure_one` through the compiled :func:`_measure_kernel` (the same
+    steps; its Otsu histogram is binned in double precision), falling back to
+    :func:`_measure_one` where the particle's position is not on the thresholded
+    region."""
+    res = np.empty(6)
+    fg = np.zeros(patch.shape, dtype=bool) if foreign is None else foreign
+    status = _measure_kernel(np.ascontiguousarray(patch, dtype=np.float64), fg, float(h),
+                             bool(dark), method == "contrast", CONTRAST_MARGIN_PX,
+                             MIN_CONTRAST_SIGMA, MIN_CONTRAST, res)
+    if status == 2:
+        return _measure_one(patch, h, dark, method, foreign)
+    if status == 1:
+        return np.full(len(SHAPE_COLUMNS), np.nan)
+    res[5] = _orientation_deg(res[5])
+    return res
+
+
 def measure_shapes(
     views: Views,
     model: LightFieldModel,
@@ -468,5 +693,5 @@ def measure_shapes(
         dz = np.abs(xyz[near, 2] - xyz[i, 2]) if near else np.zeros(0)
         close = [q for q, d in zip(near, dz, strict=True) if d <= max_dz_mm]
         foreign = _neighbour_mask(n, h, xyz[close, :2] - xyz[i, :2]) if close else None
-        out[i] = _measure_one(patches[i], h, bool(dark), method, foreign)
+        out[i] = _measure_fast(patches[i], h, bool(dark), method, foreign)
     return pd.DataFrame(out, columns=SHAPE_COLUMNS)
