@@ -208,8 +208,12 @@ class LightFieldModel(ABC):
         rho = np.hypot(uv[..., 0], uv[..., 1])
         return np.interp(rho, noise[:, 0], noise[:, 1])
 
-    def _lm(self, x, uv, st, mask, w=None, max_iter=50, tol=1e-10):
-        """Vectorised Levenberg-Marquardt over points (rows of ``x``)."""
+    def _lm(self, x, uv, st, mask, w=None, max_iter=50, tol=1e-7):
+        """Vectorised Levenberg-Marquardt over points (rows of ``x``); a point has
+        converged when an accepted step is below ``tol`` times the calibrated volume's
+        extent on every axis (1e-7: nanometres, a thousandth of the best precision; a
+        tighter limit only added iterations, 30 % of the locate time, for changes below
+        1e-7 mm)."""
         x = x.copy()
         p = len(x)
         lam = np.full(p, 1e-3)
