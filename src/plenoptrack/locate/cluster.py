@@ -273,25 +273,35 @@ def _kmeanspp_seeds(X: np.ndarray, k: int, seed: int) -> np.ndarray:
 
 
 @njit(cache=True)
+def _sq_dist(X, xx, q, cap, out):  # pragma: no cover - numba
+    """``out[i] = min(max(|X_i - X_q|^2, 0), cap[i])`` as scikit-learn's
+    ``euclidean_distances`` forms it (``-2 x.y + |y|^2 + |x|^2``); returns its sum."""
+    n, dim = X.shape
+    cq = 0.0
+    for j in range(dim):
+        cq += X[q, j] * X[q, j]
+    tot = 0.0
+    for i in range(n):
+        dot = 0.0
+        for j in range(dim):
+            dot += X[q, j] * X[i, j]
+        v = max(-2.0 * dot + cq + xx[i], 0.0)
+        v = min(v, cap[i])
+        out[i] = v
+        tot += v
+    return tot
+
+
+@njit(cache=True)
 def _kmeanspp_kernel(X, xx, first, u, k):  # pragma: no cover - numba
     """Greedy k-means++ seeding (see :func:`_kmeanspp_seeds`); ``u[c - 1]``: the uniform
     draws for centre ``c``."""
-    n, dim = X.shape
+    n = X.shape[0]
     trials = u.shape[1]
     idx = np.empty(k, dtype=np.int64)
     idx[0] = first
     closest = np.empty(n)
-    cc = 0.0
-    for j in range(dim):
-        cc += X[first, j] * X[first, j]
-    pot = 0.0
-    for i in range(n):
-        dot = 0.0
-        for j in range(dim):
-            dot += X[first, j] * X[i, j]
-        v = -2.0 * dot + cc + xx[i]
-        closest[i] = v if v > 0.0 else 0.0
-        pot += closest[i]
+    pot = _sq_dist(X, xx, first, np.full(n, np.inf), closest)
     cum = np.empty(n)
     dist = np.empty((trials, n))
     cand = np.empty(trials, dtype=np.int64)
@@ -305,28 +315,12 @@ def _kmeanspp_kernel(X, xx, first, u, k):  # pragma: no cover - numba
         best = 0
         best_pot = np.inf
         for t in range(trials):
-            q = cand[t]
-            cq = 0.0
-            for j in range(dim):
-                cq += X[q, j] * X[q, j]
-            cp = 0.0
-            for i in range(n):
-                dot = 0.0
-                for j in range(dim):
-                    dot += X[q, j] * X[i, j]
-                v = -2.0 * dot + cq + xx[i]
-                if v < 0.0:
-                    v = 0.0
-                if closest[i] < v:
-                    v = closest[i]
-                dist[t, i] = v
-                cp += v
+            cp = _sq_dist(X, xx, cand[t], closest, dist[t])
             if cp < best_pot:
                 best_pot = cp
                 best = t
         pot = best_pot
-        for i in range(n):
-            closest[i] = dist[best, i]
+        closest[:] = dist[best]
         idx[c] = cand[best]
     return idx
 

@@ -173,7 +173,8 @@ class LocateResult:
         triangulation), ``res_s_mm, res_t_mm`` (calculated - measured, mm),
         ``deblended`` (a disc of a merged region, :mod:`plenoptrack.locate.deblend`;
         ``region`` is then the merged region's label), ``superseded`` (a merged region's
-        own image, replaced by its discs).
+        own image, replaced by its discs, or a disc of a particle dissolved as a mixture of
+        two: a measurement of no single particle).
     info : dict
         Counts and timings.
     """
@@ -556,7 +557,8 @@ def _triangulate(model, members, st_img, uv_views, owner, min_views, tri, rows):
 
 def _add_missing(model, members, owner, tri, view_of, st_img, uv_views, radius, res, z_lo,
                  z_hi, n_v):
-    """Table 15: add unassigned images near the predicted (s, t) of missing views."""
+    """Table 15: add unassigned images near the predicted (s, t) of missing views (to the
+    particle nearest to them there; the more confident one first)."""
     p_all = len(members)
     free = np.flatnonzero(owner == -1)
     added: dict[int, list[int]] = {}
@@ -593,9 +595,9 @@ def _add_missing(model, members, owner, tri, view_of, st_img, uv_views, radius, 
         pos = np.concatenate([pred[sel], st_img[members[held, v]]])
         who = np.concatenate([order[li[sel]], held])
         near_d, near_k = cKDTree(pos).query(st_img[fv[k[hit]]], k=1)
-        for n, kk, nd, nk in zip(sel[hit], k[hit], near_d, near_k, strict=True):
+        for n, kk, dn, nd, nk in zip(sel[hit], k[hit], d[hit], near_d, near_k, strict=True):
             p = int(order[li[n]])
-            if who[nk] != p and nd < d[np.searchsorted(sel, n)]:
+            if who[nk] != p and nd < dn:
                 continue
             img = int(fv[kk])
             if owner[img] != -1:  # taken by a more confident particle
@@ -633,10 +635,10 @@ def _drop_merged_ghosts(st: _State, ctx: _Context, magnification: float,
     two image radii), whereas a real particle, even one partly occluded, keeps clean views
     of its own. A deblended image (a disc centre, :mod:`plenoptrack.locate.deblend`) is a
     measurement of its own particle, and counts as overlapped only when it lies within
-    ``dup_fraction`` of its radius of the other particle's predicted centre (a piece of
-    that particle's image, measured twice). Particles with more than ``fraction`` of their
-    images overlapped so are dissolved (their images become unassigned). Returns the
-    number removed.
+    ``dup_fraction`` of its radius of the other particle's predicted centre in a view where
+    that particle holds an image too (a piece of that particle's image, measured twice).
+    Particles with more than ``fraction`` of their images overlapped so are dissolved
+    (their images become unassigned). Returns the number removed.
     """
     if st.tri is None:
         return 0
@@ -666,9 +668,9 @@ def _drop_merged_ghosts(st: _State, ctx: _Context, magnification: float,
              + np.nanmax(r_p[usable], initial=0.0) + np.nan_to_num(r_own))
     tree = cKDTree(centre[usable])
     u_idx = np.flatnonzero(usable)
-    prio = np.nan_to_num(conf, nan=-1.0)
+    conf = np.nan_to_num(conf, nan=-1.0)
     removed = 0
-    order = np.argsort(prio)  # least confident first
+    order = np.argsort(conf)  # least confident first
     alive = np.ones(len(live), dtype=bool)
     for a in order:
         imgs = st.members[live[a]]
@@ -677,7 +679,7 @@ def _drop_merged_ghosts(st: _State, ctx: _Context, magnification: float,
             continue
         near_a = (u_idx[tree.query_ball_point(centre[a], reach[a] * (1 + 1e-9) + 1e-12)]
                   if usable[a] else np.arange(len(live)))
-        near_a = near_a[alive[near_a] & (near_a != a) & (prio[near_a] > prio[a])]
+        near_a = near_a[alive[near_a] & (near_a != a) & (conf[near_a] > conf[a])]
         others = np.sort(near_a)
         if not len(others):
             continue
@@ -709,7 +711,11 @@ def _drop_duplicates(st: _State, ctx: _Context, magnification: float,
     be hidden behind the near one in every view, and nothing could have measured it.
     Such pairs arise when a particle's images are split between two clusters (noisy
     centroids) or when deblended pieces of one particle's images form a second cluster.
-    The one seen in fewer views (then: the larger reprojection RMS) is dissolved.
+    The one seen in fewer views (then: the larger reprojection RMS) is dissolved, unless
+    one reprojects more than ``rms_factor`` times worse than the other: that one is not
+    one point but a mixture (the centres of discs fitted over two particles near one line
+    of sight, at an intermediate depth, typically seen in more views than either true
+    particle); it is dissolved and its images are retired, not offered to the survivor.
     Returns the number dissolved."""
     if st.tri is None:
         return 0

@@ -461,22 +461,11 @@ def _measure_kernel(patch, foreign, h, dark, contrast, margin, min_sigma, min_co
     particle: NaN) or 2 (the centre pixel is not in the thresholded region: the caller
     measures it with :func:`_measure_one`, which looks for the nearest region)."""
     n = patch.shape[0]
-    fin = np.zeros((n, n), dtype=np.bool_)
-    nf = 0
-    for r in range(n):
-        for c in range(n):
-            if np.isfinite(patch[r, c]):
-                fin[r, c] = True
-                nf += 1
-    if nf < 9:
+    flat = patch.ravel()
+    fin = np.isfinite(patch)
+    if fin.sum() < 9:
         return 1
-    vals = np.empty(nf)
-    q = 0
-    for r in range(n):
-        for c in range(n):
-            if fin[r, c]:
-                vals[q] = patch[r, c]
-                q += 1
+    vals = flat[fin.ravel()]
     lo, hi = vals.min(), vals.max()
     if hi - lo <= 1e-6 * max(abs(hi), 1e-12):
         return 1
@@ -506,28 +495,12 @@ def _measure_kernel(patch, foreign, h, dark, contrast, margin, min_sigma, min_co
                     region[rr, cc] = True
                     stack[top] = rr * n + cc
                     top += 1
-    grown = _dilate_l1(binary, margin)
-    nb = 0
-    for r in range(n):
-        for c in range(n):
-            if fin[r, c] and not grown[r, c]:
-                nb += 1
-    use_grown = nb >= 5
-    if not use_grown:
-        nb = 0
-        for r in range(n):
-            for c in range(n):
-                if fin[r, c] and not binary[r, c]:
-                    nb += 1
-        if nb < 3:
-            return 1
-    back = np.empty(nb)
-    q = 0
-    for r in range(n):
-        for c in range(n):
-            if fin[r, c] and not (grown[r, c] if use_grown else binary[r, c]):
-                back[q] = patch[r, c]
-                q += 1
+    back_px = fin & ~_dilate_l1(binary, margin)
+    if back_px.sum() < 5:
+        back_px = fin & ~binary
+    if back_px.sum() < 3:
+        return 1
+    back = flat[back_px.ravel()]
     bg = np.median(back)
     sigma = 1.4826 * np.median(np.abs(back - bg))
     extreme = np.inf if dark else -np.inf
