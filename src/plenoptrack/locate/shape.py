@@ -503,33 +503,17 @@ def _measure_kernel(patch, foreign, h, dark, contrast, margin, min_sigma, min_co
     back = flat[back_px.ravel()]
     bg = np.median(back)
     sigma = 1.4826 * np.median(np.abs(back - bg))
-    extreme = np.inf if dark else -np.inf
-    cnt = 0
-    sr = 0.0
-    sc = 0.0
-    for r in range(n):
-        for c in range(n):
-            if region[r, c]:
-                v = patch[r, c]
-                extreme = min(extreme, v) if dark else max(extreme, v)
-                cnt += 1
-                sr += r
-                sc += c
+    inside = flat[region.ravel()]
+    extreme = inside.min() if dark else inside.max()
     depth = bg - extreme if dark else extreme - bg
     if not depth > max(min_sigma * sigma, min_contrast * abs(bg)):
         return 1
-    mr, mc = sr / cnt, sc / cnt
-    a = 0.0
-    b = 0.0
-    cq = 0.0
-    for r in range(n):
-        for c in range(n):
-            if region[r, c]:
-                dr, dc = r - mr, c - mc
-                a += dc * dc
-                b += dr * dc
-                cq += dr * dr
-    a, b, cq = a / cnt, -(b / cnt), cq / cnt  # b = -0.0 for a symmetric region, as there
+    # second moments of the region (_axes)
+    rr, cc = np.nonzero(region)
+    cnt = len(rr)
+    dr = rr - rr.mean()
+    dc = cc - cc.mean()
+    a, b, cq = np.mean(dc * dc), -np.mean(dr * dc), np.mean(dr * dr)
     tr, disc = 0.5 * (a + cq), np.sqrt(0.25 * (a - cq) ** 2 + b * b)
     l1, l2 = tr + disc, max(tr - disc, 0.0)
     ecc = np.sqrt(1.0 - l2 / l1) if l1 > 0 else 0.0
@@ -541,23 +525,15 @@ def _measure_kernel(patch, foreign, h, dark, contrast, margin, min_sigma, min_co
     if not contrast:
         area = cnt * h * h
     else:
-        rest = np.zeros((n, n), dtype=np.bool_)
-        for r in range(n):
-            for c in range(n):
-                rest[r, c] = binary[r, c] and not region[r, c]
-        others = _dilate_l1(rest, 1)
-        near = _dilate_l1(region, margin)
         if dark:
             if not bg > 0:
                 return 1
         elif not extreme > bg:
             return 1
-        tot = 0.0
-        for r in range(n):
-            for c in range(n):
-                if near[r, c] and not others[r, c] and fin[r, c] and not foreign[r, c]:
-                    v = patch[r, c]
-                    tot += 1.0 - v / bg if dark else (v - bg) / (extreme - bg)
+        others = _dilate_l1(binary & ~region, 1)
+        window = _dilate_l1(region, margin) & ~others & fin & ~foreign
+        v = flat[window.ravel()]
+        tot = np.sum(1.0 - v / bg) if dark else np.sum((v - bg) / (extreme - bg))
         area = tot * h * h
         if not area > 0:
             return 1
