@@ -195,6 +195,20 @@ def test_detect_target_all_views_same_physical_dot(rig, z, dark):
     assert np.median(slopes) == pytest.approx(1 - 1 / a, rel=0.15)
 
 
+def test_detect_target_skips_views_off_the_mla(rig):
+    """An outer view with (almost) no valid pixels -- on a 800 x 600 rig with the MLA
+    turned by 2 deg the (+-2, +-5) px views of the 11 px aperture keep 3 valid pixels
+    after white normalisation -- is skipped, not an error for the whole card (it was:
+    "dot image has fewer than 16 valid pixels")."""
+    views, _ = card_views(rig, 5.0, seed=5)
+    outer = int(np.argmax(np.hypot(*views.offsets_px.T)))
+    views.images[outer] = np.nan
+    views.images[outer, 10, 10:13] = 1.0
+    out = detect_target(views, spacing_mm=SPACING, z_mm=5.0)
+    assert outer not in set(out.view)
+    assert out.view.nunique() >= 0.8 * views.n_views
+
+
 def test_detect_target_errors_name_the_view(rig):
     views, _ = card_views(rig, 0.0, extent=(1.2, 1.2), seed=6)  # a 1 x 1 "grid"
     with pytest.raises(PlenoptrackError, match=r"view \d+ \(offset 0, 0 px\)"):

@@ -542,7 +542,11 @@ def detect_target(
     for m in order:
         if m == c:
             continue
-        d = find_dots(views.images[m], dark=dark, method=method, **find_kw)
+        try:
+            d = find_dots(views.images[m], dark=dark, method=method, **find_kw)
+        except PlenoptrackError:  # (almost) no valid pixels: an outer view off the MLA
+            skipped.append(m)
+            continue
         if len(d) == 0:
             skipped.append(m)
             continue
