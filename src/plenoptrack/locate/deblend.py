@@ -497,7 +497,7 @@ def _centres_in_region(seg: Segmentation, units: dict, labels: np.ndarray, p: np
 def deblend_regions(seg: Segmentation, views, labels: np.ndarray, *,
                     radii_mm: tuple[float, float] = (0.01, 2.0), max_components: int = 6,
                     gain: float = 0.3, noise_factor: float = 6.0,
-                    min_visible: float = 0.25, min_radius_px: float = 1.5, pad_px: int = 2,
+                    min_visible: float = 0.25, min_radius_px: float = 1.0, pad_px: int = 2,
                     units: dict | None = None) -> pd.DataFrame:
     """Split merged regions into the particle images they are made of.
 
@@ -533,10 +533,11 @@ def deblend_regions(seg: Segmentation, views, labels: np.ndarray, *,
     min_visible : float
         Least fraction of a disc's area not covered by the other discs.
     min_radius_px : float
-        Least radius of a disc, view px (and at least the lower limit of ``radii_mm``):
-        a smaller disc is not resolved by the view's pixels, and where the images are
-        that small (low magnification, one pixel per microlens) the fits otherwise cut
-        single images into 4-6 sub-pixel discs.
+        Least radius of a disc, view px (and at least the lower limit of ``radii_mm``).
+        Where the images are small (low magnification, one pixel per microlens: radii of
+        1-2.5 px), the fits otherwise cut single images into 4-6 discs of 0.5-0.7 px
+        (ghosts); 1.5 px kept those out but also the true discs of overlapping images
+        there (2 of 37 spheres lost, depth scatter 0.02 -> 0.07 dz), 1 px does neither.
     pad_px : int
         Growth of the region's bounding box for the fit, px.
     units : dict, optional

@@ -745,7 +745,7 @@ def _drop_duplicates(st: _State, ctx: _Context, magnification: float,
     return int(gone.sum())
 
 
-def _drop_inconsistent(st: _State, ctx: _Context, factor: float = 4.0,
+def _drop_inconsistent(st: _State, ctx: _Context, factor: float = 6.0,
                        floor_px: float = 0.25) -> int:
     """Dissolve particles whose images are not those of one point: a reprojection RMS
     above ``factor`` times the frame's median RMS (and above ``floor_px`` view pixels).
@@ -754,7 +754,11 @@ def _drop_inconsistent(st: _State, ctx: _Context, factor: float = 4.0,
     images that are uniformly inconsistent (pieces of different particles combined) is
     not caught by it. On the dense simulated fields of ``benchmarks/bench_locate.py`` the
     RMS of true particles is at most 3.1 times the median, that of such mixtures 4-15
-    times (with binarised centroids the median is larger, and a mixture may pass).
+    times; mixtures that share images with true particles are also removed by the test
+    for particles measured twice (:func:`_drop_duplicates`), and with it the dense
+    benchmark's results are the same for factors 4, 6 and 8. On an 800 x 600 rig a pair
+    of true particles that overlap in every view, near the field's edge, reprojected at
+    4-4.5 times the median (deblended discs of partial images): 6 keeps them.
     Returns the number dissolved."""
     if st.tri is None:
         return 0
