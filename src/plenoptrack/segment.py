@@ -410,6 +410,21 @@ def _label_kernel(sig, thr, lab, counts):  # pragma: no cover - numba
         counts[m] = k
 
 
+@njit(cache=True, inline="always")
+def _nearest_in_row(gcol, base, c, start, stop, step, best):  # pragma: no cover - numba
+    """Smallest ``(cc - c)^2 + gcol[base + cc]^2`` below ``best`` over the columns
+    ``cc = start, start + step, ...`` (to ``stop``) of one window row: the search outwards
+    from column ``c`` ends where ``(cc - c)^2`` alone reaches the best so far."""
+    for cc in range(start, stop, step):
+        dc2 = (cc - c) * (cc - c)
+        if dc2 >= best:
+            break
+        g = gcol[base + cc]
+        if dc2 + g * g < best:
+            best = dc2 + g * g
+    return best
+
+
 @njit(parallel=True, cache=True)
 def _split_kernel(lab, idx, view, bbox, h, min_piece, piece, count):  # pragma: no cover
     """Split the regions ``idx`` (0-based label numbers) along the necks of their distance
@@ -465,20 +480,8 @@ def _split_kernel(lab, idx, view, bbox, h, min_piece, piece, count):  # pragma: 
             r = fg[k] // wc
             c = fg[k] % wc
             best = min((c + 1) * (c + 1), (wc - c) * (wc - c))
-            for cc in range(c, wc):
-                dc2 = (cc - c) * (cc - c)
-                if dc2 >= best:
-                    break
-                g = gcol[r * wc + cc]
-                if dc2 + g * g < best:
-                    best = dc2 + g * g
-            for cc in range(c - 1, -1, -1):
-                dc2 = (c - cc) * (c - cc)
-                if dc2 >= best:
-                    break
-                g = gcol[r * wc + cc]
-                if dc2 + g * g < best:
-                    best = dc2 + g * g
+            best = _nearest_in_row(gcol, r * wc, c, c, wc, 1, best)
+            best = _nearest_in_row(gcol, r * wc, c, c - 1, -1, -1, best)
             dist[fg[k]] = math.sqrt(best)
         order = np.argsort(-dist[fg], kind="mergesort")
         parent = np.full(npx, -1, dtype=np.int64)

@@ -140,7 +140,7 @@ def _normal(p, k, rc, x, w, n, A, g, J):  # pragma: no cover - numba
 
 
 @njit(parallel=True, cache=True)
-def _lm_kernel(rc, x, w, npx, rows, P, k, n_iter, rtol, r_max, sse_out):  # pragma: no cover
+def _lm_kernel(rc, x, w, npx, rows, P, k, n_iter, r_max, sse_out):  # pragma: no cover
     """Levenberg-Marquardt of every row of ``P`` (in place; patch ``rows[j]`` for row
     ``j``), parallel over regions."""
     Q = 4 * k + 2
@@ -190,7 +190,7 @@ def _lm_kernel(rc, x, w, npx, rows, P, k, n_iter, rtol, r_max, sse_out):  # prag
                 g, gn = gn, g
                 sse = sn
                 lam = max(lam / 3.0, 1e-7)
-                if rel < rtol:
+                if rel < 1e-3:
                     break
             else:
                 lam *= 4.0
@@ -219,7 +219,7 @@ def _residual_peak(rc, x, w, npx, rows, P, k, out):  # pragma: no cover - numba
 
 
 def fit_discs(rc: np.ndarray, x: np.ndarray, w: np.ndarray, p0: np.ndarray, k: int, *,
-              n_iter: int = 20, rtol: float = 1e-3, r_max_px: np.ndarray | float = np.inf,
+              n_iter: int = 20, r_max_px: np.ndarray | float = np.inf,
               npx: np.ndarray | None = None, rows: np.ndarray | None = None
               ) -> tuple[np.ndarray, np.ndarray]:
     """Levenberg-Marquardt fit of ``k`` opaque discs to each of a batch of image patches.
@@ -238,9 +238,6 @@ def fit_discs(rc: np.ndarray, x: np.ndarray, w: np.ndarray, p0: np.ndarray, k: i
         Number of discs.
     n_iter : int
         Most iterations.
-    rtol : float
-        Stop when an accepted step lowers the residual sum of squares by less than this
-        fraction of it.
     r_max_px : float or ndarray (B,)
         Largest radius allowed, px. Centres are kept within the patch's fitted pixels,
         blurs within 0.3-3 px.
@@ -280,7 +277,6 @@ def fit_discs(rc: np.ndarray, x: np.ndarray, w: np.ndarray, p0: np.ndarray, k: i
     pm = np.ascontiguousarray(p[order])
     sse = np.zeros(B)
     _lm_kernel(rcc, xx, ww, npx, np.ascontiguousarray(rows[order]), pm, int(k), int(n_iter),
-               float(rtol),
                np.ascontiguousarray(r_max[order]), sse)
     p[order] = pm
     out = np.empty(B)
