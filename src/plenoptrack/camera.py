@@ -236,29 +236,61 @@ class Camera:
                 source,
             )
 
+    def differences(self, other: Camera, *, rtol: float = 1e-9) -> list[tuple[str, Any, Any]]:
+        """Fields set in both cameras whose values differ.
+
+        Returns
+        -------
+        list of (field, mine, theirs)
+            ``field`` as ``"[section] key"``; numbers are compared with relative
+            tolerance ``rtol``.
+        """
+        out = []
+        for name in _SECTIONS:
+            a, b = getattr(self, name), getattr(other, name)
+            for f in fields(a):
+                x, y = getattr(a, f.name), getattr(b, f.name)
+                if x is None or y is None:
+                    continue
+                if isinstance(x, str) or isinstance(y, str):
+                    same = x == y
+                else:
+                    same = math.isclose(float(x), float(y), rel_tol=rtol, abs_tol=1e-15)
+                if not same:
+                    out.append((f"[{name}] {f.name}", x, y))
+        return out
+
     # ------------------------------------------------------------------ derived
-    def _need(self, section: str, key: str) -> float:
+    def need(self, section: str, key: str) -> float:
+        """The value of ``[section] key``, or a clear error naming it when it is unset."""
         val = getattr(getattr(self, section), key)
         if val is None:
             raise _missing(f"[{section}] {key}")
         return val
 
     @property
+    def has_optics(self) -> bool:
+        """True when millimetre light-field coordinates can be computed: pixel pitch,
+        microlens focal length, main-lens focal length and magnification are set."""
+        return None not in (self.sensor.pixel_pitch_mm, self.microlens_array.focal_length_mm,
+                            self.main_lens.focal_length_mm, self.main_lens.magnification)
+
+    @property
     def optics(self) -> ThinLens:
         """The main lens as a :class:`ThinLens` (needs focal length and magnification)."""
         return ThinLens(
-            self._need("main_lens", "focal_length_mm"), self._need("main_lens", "magnification")
+            self.need("main_lens", "focal_length_mm"), self.need("main_lens", "magnification")
         )
 
     @property
     def aperture_diameter_mm(self) -> float:
         """Main-lens aperture diameter ``F / N``, mm."""
-        return self._need("main_lens", "focal_length_mm") / self._need("main_lens", "f_number")
+        return self.need("main_lens", "focal_length_mm") / self.need("main_lens", "f_number")
 
     @property
     def pixels_per_microlens(self) -> float:
         """``N = p_mu / p_p``: sensor pixels across one microlens pitch."""
-        return self._need("microlens_array", "pitch_mm") / self._need("sensor", "pixel_pitch_mm")
+        return self.need("microlens_array", "pitch_mm") / self.need("sensor", "pixel_pitch_mm")
 
     @property
     def uv_per_pixel_mm(self) -> float:
@@ -268,27 +300,76 @@ class Camera:
         aperture point ``u = -d * l_i / f_mu``; this is ``p_p * l_i / f_mu``.
         """
         return (
-            self._need("sensor", "pixel_pitch_mm")
+            self.need("sensor", "pixel_pitch_mm")
             * self.optics.l_i
-            / self._need("microlens_array", "focal_length_mm")
+            / self.need("microlens_array", "focal_length_mm")
         )
 
     @property
     def micro_image_scale(self) -> float:
         """``(l_i + f_mu) / l_i``: micro-image centres are microlens centres times this."""
         li = self.optics.l_i
-        return (li + self._need("microlens_array", "focal_length_mm")) / li
+        return (li + self.need("microlens_array", "focal_length_mm")) / li
 
     def resolution(self) -> Resolution:
         """Resolution theory of seed Eqs. 10-13 for this rig."""
         return resolution(
-            focal_length_mm=self._need("main_lens", "focal_length_mm"),
-            magnification=self._need("main_lens", "magnification"),
-            microlens_pitch_mm=self._need("microlens_array", "pitch_mm"),
-            microlens_focal_length_mm=self._need("microlens_array", "focal_length_mm"),
-            pixel_pitch_mm=self._need("sensor", "pixel_pitch_mm"),
+            focal_length_mm=self.need("main_lens", "focal_length_mm"),
+            magnification=self.need("main_lens", "magnification"),
+            microlens_pitch_mm=self.need("microlens_array", "pitch_mm"),
+            microlens_focal_length_mm=self.need("microlens_array", "focal_length_mm"),
+            pixel_pitch_mm=self.need("sensor", "pixel_pitch_mm"),
             f_number=self.main_lens.f_number,
         )
+
+
+def choose_camera(
+    explicit: Camera | None = None,
+    stored: list[tuple[Camera | None, str | PathLike | None]] | tuple = (),
+    *,
+    explicit_source: str | PathLike | None = None,
+) -> tuple[Camera | None, str | None]:
+    """The camera a verb works with: optics given once travel with the data.
+
+    Parameters
+    ----------
+    explicit : Camera, optional
+        A camera given for this call (``--camera``); it overrides every stored one.
+    stored : list of (Camera or None, source)
+        The cameras carried by the files of the call, in order of precedence (the
+        calibration file first, then the MLA file); ``source`` names the file.
+    explicit_source : path, optional
+        Name of the explicit camera's file, for the result.
+
+    Returns
+    -------
+    camera : Camera or None
+        ``explicit``, else the first stored camera, else None.
+    source : str or None
+        The file it comes from.
+
+    Raises
+    ------
+    PlenoptrackError
+        Without an explicit camera, when two stored cameras disagree on a value (the
+        message names both files and the field): silently preferring one would give
+        millimetre coordinates that the other file's users did not mean.
+    """
+    if explicit is not None:
+        return explicit, None if explicit_source is None else str(explicit_source)
+    have = [(c, s) for c, s in stored if c is not None]
+    if not have:
+        return None, None
+    first, src = have[0]
+    for other, osrc in have[1:]:
+        diff = first.differences(other)
+        if diff:
+            key, a, b = diff[0]
+            more = f" (and {len(diff) - 1} more)" if len(diff) > 1 else ""
+            raise PlenoptrackError(
+                f"{src} and {osrc} disagree on the camera's {key}: {a!r} vs {b!r}{more}; "
+                "give --camera to say which optics to use")
+    return first, None if src is None else str(src)
 
 
 @dataclass(frozen=True)

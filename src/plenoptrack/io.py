@@ -118,6 +118,45 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     return np.ascontiguousarray(out)
 
 
+def read_mean_image(paths: list[str | os.PathLike] | tuple) -> np.ndarray:
+    """Read several exposures of one scene (e.g. white images) and average them.
+
+    Averaging ``n`` white images lowers their photon noise by ``sqrt(n)`` (the seed's
+    ``avgcal.tif`` was such an average).
+
+    Parameters
+    ----------
+    paths : list of path
+        At least one image file, all of the same size (any format :func:`read_image`
+        reads; 8-bit, 12-bit-in-16-bit and 16-bit data are averaged as counts).
+
+    Returns
+    -------
+    image : ndarray of float32, shape (H, W)
+        The pixel-wise mean, counts.
+
+    Raises
+    ------
+    PlenoptrackError
+        If there is no file, a file cannot be read, or the sizes differ (naming the file).
+    """
+    paths = list(paths)
+    if not paths:
+        raise PlenoptrackError("no image given")
+    first = read_image(paths[0])
+    if len(paths) == 1:
+        return first
+    acc = first.astype(np.float64)
+    for p in paths[1:]:
+        img = read_image(p)
+        if img.shape != first.shape:
+            raise PlenoptrackError(
+                f"image is {img.shape[1]}x{img.shape[0]} px but {paths[0]} is "
+                f"{first.shape[1]}x{first.shape[0]} px; averaged images must have one size", p)
+        acc += img
+    return (acc / len(paths)).astype(np.float32)
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it onto ``path`` on success.

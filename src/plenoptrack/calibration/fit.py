@@ -36,7 +36,7 @@ from plenoptrack.camera import Camera
 from plenoptrack.errors import PlenoptrackError
 from plenoptrack.io import read_image, read_json, read_table, write_json
 from plenoptrack.lightfield import decode, perspective_views
-from plenoptrack.lightfield.decode import DEFAULT_SAMPLES1D
+from plenoptrack.lightfield.decode import DEFAULT_SAMPLES1D, decode_white
 from plenoptrack.mla.grid import MicrolensGrid
 from plenoptrack.targets import detect_target
 
@@ -120,12 +120,16 @@ def measure_targets(
     camera: Camera | None = None,
     samples1d: int = DEFAULT_SAMPLES1D,
     white: np.ndarray | None = None,
+    dark: np.ndarray | None = None,
     origin_px: tuple[float, float] | None = None,
     centroid: str = "weighted",
     vdw: bool = False,
     progress=None,
 ) -> pd.DataFrame:
     """Dot observations of every target image, indices consistent across depths.
+
+    ``white`` (flat field) is decoded once for all images; ``dark`` is subtracted from
+    every target image and from the white image.
 
     Returns
     -------
@@ -137,10 +141,13 @@ def measure_targets(
     """
     cam = camera if camera is not None else grid.camera
     parts, skipped, stacks = [], {}, []
+    if white is not None:
+        white = decode_white(white, grid, samples1d=samples1d, dark=dark)
     for k, tg in enumerate(targets):
         raw = read_image(tg.path) if tg.image is None else np.asarray(tg.image, np.float32)
         grid.check_image(raw, tg.path)
-        lf = decode(raw, grid, samples1d=samples1d, white=white, camera=cam, raw_path=tg.path)
+        lf = decode(raw, grid, samples1d=samples1d, white=white, dark=dark, camera=cam,
+                    raw_path=tg.path)
         views = perspective_views(lf)
         z = tg.z_mm if tg.z_mm is not None else float(np.median(tg.dots.Z_mm))
         try:
@@ -608,6 +615,11 @@ class CalibrationFile:
     order : int or None
     summary : dict
         Diagnostics summary at fit time.
+    camera : Camera or None
+        The camera description the calibration was fitted with: its millimetre
+        light-field coordinates ``(u, v, s, t)`` are those of this camera, so every later
+        use of the calibration takes its optics from here (``--camera`` overrides).
+        None in files written before it was stored.
     """
 
     model: LightFieldModel
@@ -617,6 +629,7 @@ class CalibrationFile:
     offsets_px: np.ndarray
     order: int | None = None
     summary: dict[str, Any] = field(default_factory=dict)
+    camera: Camera | None = None
 
     @property
     def method(self) -> str:
@@ -630,6 +643,7 @@ class CalibrationFile:
             "mla_fingerprint": self.mla_fingerprint, "spacing_mm": self.spacing_mm,
             "samples1d": self.samples1d, "views_offsets_px": np.asarray(self.offsets_px)
             .tolist(), "model": self.model.to_dict(), "summary": self.summary,
+            "camera": None if self.camera is None else self.camera.to_dict(),
         }
 
     def save(self, path: str | Path) -> None:
@@ -647,9 +661,11 @@ class CalibrationFile:
                                    path)
         try:
             model = LightFieldModel.from_dict(d["model"])
+            cam = d.get("camera")
             cal = cls(model, str(d["mla_fingerprint"]), float(d["spacing_mm"]),
                       int(d["samples1d"]), np.asarray(d["views_offsets_px"], float),
-                      d.get("order"), dict(d.get("summary", {})))
+                      d.get("order"), dict(d.get("summary", {})),
+                      None if cam is None else Camera.from_dict(cam, path))
         except PlenoptrackError as exc:
             raise PlenoptrackError(exc.reason, path) from None
         except (KeyError, TypeError, ValueError) as exc:
@@ -679,6 +695,7 @@ def calibrate(
     camera: Camera | None = None,
     samples1d: int = DEFAULT_SAMPLES1D,
     white: np.ndarray | None = None,
+    dark: np.ndarray | None = None,
     origin_px: tuple[float, float] | None = None,
     centroid: str = "weighted",
     heldout: bool = True,
@@ -689,6 +706,10 @@ def calibrate(
     ``order``: polynomial order of DLFC/VDW (1-4), or ``"auto"`` (default): the seed's 3,
     or 4 when it is measurably better on held-out planes (:func:`select_order`; DLFC only,
     and only with at least 7 planes; VDW uses 3).
+
+    ``camera`` (default: the grid's) gives the millimetre light-field coordinates; the
+    calibration stores it, so later verbs take their optics from the calibration file.
+    ``white`` / ``dark``: flat field and dark frame (see :func:`measure_targets`).
 
     Returns the calibration, its diagnostics and the dot observations.
     """
@@ -713,7 +734,7 @@ def calibrate(
                 f"an order-{order} {method.upper()} needs more than {order + 1} target depths "
                 f"(got {n_planes} images); add planes or lower --order")
     obs = measure_targets(targets, grid, spacing_mm=spacing_mm, camera=cam,
-                          samples1d=samples1d, white=white, origin_px=origin_px,
+                          samples1d=samples1d, white=white, dark=dark, origin_px=origin_px,
                           centroid=centroid, vdw=(method == "vdw"), progress=progress)
     scores = {}
     if auto and method == "dlfc":
@@ -725,5 +746,6 @@ def calibrate(
     offsets = obs[["view", "du_px", "dv_px"]].drop_duplicates().sort_values("view")[
         ["du_px", "dv_px"]].to_numpy(float)
     cal = CalibrationFile(model, grid.fingerprint(), float(spacing_mm), int(samples1d),
-                          offsets, order if method != "thinlens" else None, diag.summary)
+                          offsets, order if method != "thinlens" else None, diag.summary,
+                          camera=cam)
     return cal, diag, obs

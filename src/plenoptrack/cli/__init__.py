@@ -24,8 +24,19 @@ app = typer.Typer(
 )
 
 
+def _print_version(value: bool) -> None:
+    if value:
+        from plenoptrack import __version__
+
+        typer.echo(f"plenoptrack {__version__}")
+        raise typer.Exit()
+
+
 @app.callback()
-def _root() -> None:
+def _root(
+    version: bool = typer.Option(False, "--version", callback=_print_version, is_eager=True,
+                                 help="Print the version and exit."),
+) -> None:
     """Calibrated 3D particle measurements from a single unfocused plenoptic camera."""
 
 

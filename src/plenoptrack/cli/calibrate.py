@@ -9,26 +9,24 @@ another), indices kept consistent across planes.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
-import numpy as np
-import pandas as pd
 import typer
 
-from plenoptrack.calibration.fit import (
-    METHOD_NAMES,
-    CalibrationFile,
-    calibrate,
-    dot_table,
-    read_manifest,
-    write_report,
-)
-from plenoptrack.cli.common import check_output, load_grid_camera, progress
+from plenoptrack.cli.common import check_output, load_inputs, progress
 from plenoptrack.errors import PlenoptrackError
-from plenoptrack.io import read_image, write_table
-from plenoptrack.lightfield import decode, perspective_views
-from plenoptrack.lightfield.decode import DEFAULT_SAMPLES1D
-from plenoptrack.targets import detect_target
+
+if TYPE_CHECKING:  # heavy modules are imported where they are used (start-up time)
+    import numpy as np
+    import pandas as pd
+
+    from plenoptrack.calibration.fit import CalibrationFile
+
+#: the views of a calibration (``plenoptrack.lightfield.decode.DEFAULT_SAMPLES1D``; a
+#: test checks they agree)
+DEFAULT_SAMPLES1D = 11
+#: calibration methods (``plenoptrack.calibration.fit.METHOD_NAMES``; a test checks)
+METHOD_NAMES = ("dlfc", "vdw", "thinlens")
 
 app = typer.Typer(help="Volumetric calibration (thin lens, VDW, DLFC) from dot-card images.",
                   no_args_is_help=True)
@@ -38,14 +36,19 @@ CameraOpt = Annotated[Path | None, typer.Option(
     "--camera", help="Camera TOML (optics; overrides the MLA file's).")]
 WhiteOpt = Annotated[Path | None, typer.Option(
     "--white", help="White image for normalisation of the target views.")]
+DarkOpt = Annotated[Path | None, typer.Option(
+    "--dark", help="Dark frame subtracted from the target and white images.")]
 OriginOpt = Annotated[tuple[float, float] | None, typer.Option(
     "--origin-px", help="Sensor position X Y (px) near the image of the origin dot "
     "(default: the sensor centre).")]
 
 
-def _white(path: Path | None, grid):
+def _image(path: Path | None, grid):
+    """An optional image of the grid's size (white image, dark frame), or None."""
     if path is None:
         return None
+    from plenoptrack.io import read_image
+
     img = read_image(path)
     grid.check_image(img, path)
     return img
@@ -65,6 +68,7 @@ def fit_cmd(
         "better on held-out planes (DLFC, >= 7 planes).")] = "auto",
     camera: CameraOpt = None,
     white: WhiteOpt = None,
+    dark: DarkOpt = None,
     samples1d: Annotated[int, typer.Option(help="Aperture diameter in view offsets (11 -> "
                                            "97 views).")] = DEFAULT_SAMPLES1D,
     origin_px: OriginOpt = None,
@@ -75,7 +79,16 @@ def fit_cmd(
     heldout: Annotated[bool, typer.Option(
         "--heldout/--no-heldout", help="Leave-one-plane-out accuracy check.")] = True,
 ) -> None:
-    """Fit a volumetric calibration to dot-card images at known depths."""
+    """Fit a volumetric calibration to dot-card images at known depths.
+
+    The calibration file keeps the camera description it was fitted with (--camera, else
+    the MLA file's): later verbs take the optics from it.
+    """
+    import warnings
+
+    from plenoptrack.calibration.fit import calibrate, read_manifest, write_report
+    from plenoptrack.io import write_table
+
     if method not in METHOD_NAMES:
         raise PlenoptrackError(f"--method must be one of {', '.join(METHOD_NAMES)}, "
                                f"got {method!r}")
@@ -88,12 +101,20 @@ def fit_cmd(
     check_output(out)
     if report is not None and report.exists() and not report.is_dir():
         raise PlenoptrackError("report path exists and is not a folder", report)
-    grid, cam = load_grid_camera(mla, camera)
+    inp = load_inputs(mla, camera=camera)
+    grid, cam = inp.grid, inp.camera
+    if camera is not None and grid.camera is not None:
+        diff = cam.differences(grid.camera)
+        if diff:
+            key, a, b = diff[0]
+            warnings.warn(f"{camera} and the camera of {mla} differ on {key} ({a!r} vs {b!r}); "
+                          f"the calibration keeps {camera}'s, so later verbs given both "
+                          f"{out} and {mla} need --camera", stacklevel=1)
     tg = read_manifest(targets)
-    w = _white(white, grid)
+    w, dk = _image(white, grid), _image(dark, grid)
     with progress("measuring targets", len(tg)) as advance:
         cal, diag, obs = calibrate(tg, grid, spacing_mm=spacing_mm, method=method, order=order,
-                                   camera=cam, samples1d=samples1d, white=w,
+                                   camera=cam, samples1d=samples1d, white=w, dark=dk,
                                    origin_px=origin_px, centroid=centroid, heldout=heldout,
                                    progress=advance)
     cal.save(out)
@@ -128,7 +149,7 @@ def fit_cmd(
 
 
 def check_target(cal: CalibrationFile, image: np.ndarray, grid, cam, *, z_mm: float,
-                 white=None, origin_px=None, source=None) -> pd.DataFrame:
+                 white=None, dark=None, origin_px=None, source=None) -> pd.DataFrame:
     """Triangulate every dot of a held-out target image with a calibration.
 
     Returns one row per dot seen in at least 5 views: ``x_mm, y_mm, z_mm, n_views``
@@ -136,7 +157,14 @@ def check_target(cal: CalibrationFile, image: np.ndarray, grid, cam, *, z_mm: fl
     origin by the triangulated positions), nominal ``X_mm, Y_mm, Z_mm`` and the errors
     ``dx_mm, dy_mm, dz_mm``, plus ``sigma_x_mm, sigma_y_mm, sigma_z_mm`` and ``rms_mm``.
     """
-    lf = decode(image, grid, samples1d=cal.samples1d, white=white, camera=cam,
+    import numpy as np
+    import pandas as pd
+
+    from plenoptrack.calibration.fit import dot_table
+    from plenoptrack.lightfield import decode, perspective_views
+    from plenoptrack.targets import detect_target
+
+    lf = decode(image, grid, samples1d=cal.samples1d, white=white, dark=dark, camera=cam,
                 raw_path=source)
     views = perspective_views(lf)
     try:
@@ -174,18 +202,27 @@ def check_cmd(
     out: Annotated[Path, typer.Option("--out", "-o", help="Dots table (CSV or .parquet).")],
     camera: CameraOpt = None,
     white: WhiteOpt = None,
+    dark: DarkOpt = None,
     origin_px: OriginOpt = None,
 ) -> None:
-    """Triangulate the dots of a held-out target image (seed Chapter III.C check)."""
-    if not np.isfinite(z_mm):
+    """Triangulate the dots of a held-out target image (seed Chapter III.C check).
+
+    The optics come from --camera, else the calibration file, else the MLA file.
+    """
+    import math
+
+    import numpy as np
+
+    from plenoptrack.io import write_table
+
+    if not math.isfinite(z_mm):
         raise PlenoptrackError("--z-mm must be finite")
     check_output(out)
-    grid, cam = load_grid_camera(mla, camera)
-    cal = CalibrationFile.load(cal_path, grid)
-    img = read_image(image)
-    grid.check_image(img, image)
-    table = check_target(cal, img, grid, cam, z_mm=z_mm, white=_white(white, grid),
-                         origin_px=origin_px, source=image)
+    inp = load_inputs(mla, camera=camera, calibration=cal_path)
+    grid, cam, cal = inp.grid, inp.camera, inp.calibration
+    img = _image(image, grid)
+    table = check_target(cal, img, grid, cam, z_mm=z_mm, white=_image(white, grid),
+                         dark=_image(dark, grid), origin_px=origin_px, source=image)
     write_table(out, table)
 
     def rms(c):

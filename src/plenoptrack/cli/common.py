@@ -4,38 +4,104 @@ from __future__ import annotations
 
 import sys
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
-from plenoptrack.camera import Camera
 from plenoptrack.errors import PlenoptrackError
+
+if TYPE_CHECKING:  # the CLI imports these where they are used (start-up time)
+    from plenoptrack.calibration.fit import CalibrationFile
+    from plenoptrack.camera import Camera
+    from plenoptrack.mla.grid import MicrolensGrid
 
 
 def load_camera(path: Path | None) -> Camera | None:
     """Camera from a TOML file, or None when no file is given."""
-    return None if path is None else Camera.from_toml(path)
+    if path is None:
+        return None
+    from plenoptrack.camera import Camera
+
+    return Camera.from_toml(path)
+
+
+@dataclass
+class Inputs:
+    """What a verb works with: the grid, the optics and (optionally) the calibration.
+
+    Attributes
+    ----------
+    grid : MicrolensGrid
+    camera : Camera or None
+        ``--camera``, else the calibration file's, else the MLA file's (None: no optics
+        anywhere; only pixel-unit work is possible).
+    camera_source : str or None
+        The file the camera comes from (for messages).
+    calibration : CalibrationFile or None
+    """
+
+    grid: MicrolensGrid
+    camera: Camera | None
+    camera_source: str | None
+    calibration: CalibrationFile | None = None
+
+
+def load_inputs(mla: Path, *, camera: Path | None = None, calibration: Path | None = None,
+                need_optics: bool = True) -> Inputs:
+    """Load the MLA file, the calibration and the camera, and decide the optics.
+
+    Optics are given once (``../shared/DESIGN.md``): the camera is ``--camera`` when
+    given, else the one the calibration was fitted with, else the MLA file's. Two files
+    that disagree on a value are refused (without ``--camera``); a ``--camera`` that
+    differs from the calibration's is used, with a warning, since the calibration's ray
+    coordinates were computed with the other. ``need_optics``: the verb needs
+    millimetre coordinates, so a missing or incomplete camera is an error.
+    """
+    import warnings
+
+    from plenoptrack.camera import choose_camera
+    from plenoptrack.lightfield.decode import check_camera_matches
+    from plenoptrack.mla.grid import MicrolensGrid
+
+    grid = MicrolensGrid.load(mla)
+    cal = None
+    if calibration is not None:
+        from plenoptrack.calibration.fit import CalibrationFile
+
+        cal = CalibrationFile.load(calibration, grid)
+    explicit = load_camera(camera)
+    if explicit is not None and cal is not None and cal.camera is not None:
+        diff = explicit.differences(cal.camera)
+        if diff:
+            key, a, b = diff[0]
+            warnings.warn(f"{camera} differs from the camera {calibration} was fitted with on "
+                          f"{key} ({a!r} vs {b!r}): the calibration's ray coordinates assume "
+                          "the latter", stacklevel=2)
+    stored: list[tuple[Any, Any]] = [(grid.camera, mla)]
+    if cal is not None:
+        stored.insert(0, (cal.camera, calibration))
+    cam, src = choose_camera(explicit, stored, explicit_source=camera)
+    check_camera_matches(grid, cam, src)
+    if need_optics:
+        if cam is None:
+            raise PlenoptrackError(
+                "no camera description: give --camera CAMERA.toml, or use a calibration or "
+                "MLA file made with one (calibrate fit / mla calibrate --camera); (u, v) and "
+                "(s, t) in mm need the pixel pitch, the microlens focal length and the "
+                "main-lens focal length and magnification", mla)
+        try:
+            cam.uv_per_pixel_mm  # noqa: B018 - needs pixel pitch, f_mu, F, M
+            cam.micro_image_scale  # noqa: B018
+        except PlenoptrackError as exc:
+            raise PlenoptrackError(exc.reason, src) from None
+    return Inputs(grid=grid, camera=cam, camera_source=src, calibration=cal)
 
 
 def load_grid_camera(mla: Path, camera: Path | None):
     """The microlens grid and the camera to use with it (``--camera`` overrides the MLA
     file's), validated: sizes agree and the optics give millimetre coordinates."""
-    from plenoptrack.lightfield.decode import check_camera_matches
-    from plenoptrack.mla.grid import MicrolensGrid
-
-    grid = MicrolensGrid.load(mla)
-    cam = load_camera(camera)
-    check_camera_matches(grid, cam, camera)
-    use = cam if cam is not None else grid.camera
-    if use is None:
-        raise PlenoptrackError(
-            "the MLA file carries no camera description and no --camera was given; "
-            "(u, v) and (s, t) in mm need the pixel pitch, microlens focal length and the "
-            "main-lens focal length and magnification", mla)
-    try:
-        use.uv_per_pixel_mm  # noqa: B018 - needs pixel pitch, f_mu, F, M
-        use.micro_image_scale  # noqa: B018
-    except PlenoptrackError as exc:
-        raise PlenoptrackError(exc.reason, camera if cam is not None else mla) from None
-    return grid, use
+    inp = load_inputs(mla, camera=camera)
+    return inp.grid, inp.camera
 
 
 def check_output(path: Path, *, overwrite: bool = True) -> Path:

@@ -1,9 +1,10 @@
 """``plenoptrack locate``: 3D particles from one raw frame (seed perspective-shift method).
 
-Every parameter of seed Table 10 is an option with the seed's default (except
-``--z-lim``, which defaults to the calibrated depth range). Output: the particles table
-(DESIGN.md columns plus reprojection RMS and covariance sigmas), optionally the per-view
-particle images (``--images``) and plots (``--plot DIR``).
+Every parameter of Hall (2019) Table 10 is an option with the seed's default, except
+``--z-lim`` (default: the calibrated depth range) and the optics (main-lens focal length,
+f-number, magnification: default the camera the calibration was fitted with). Output: the
+particles table (DESIGN.md columns plus reprojection RMS and covariance sigmas),
+optionally the per-view particle images (``--images``) and plots (``--plot DIR``).
 """
 
 from __future__ import annotations
@@ -14,11 +15,8 @@ from typing import Annotated
 
 import typer
 
-from plenoptrack.calibration.fit import CalibrationFile
-from plenoptrack.cli.common import check_output, load_grid_camera
+from plenoptrack.cli.common import check_output, load_inputs
 from plenoptrack.errors import PlenoptrackError
-from plenoptrack.io import read_image, write_table
-from plenoptrack.locate.perspective import LocateParams, frame_views, locate_views
 
 
 def locate_cmd(
@@ -35,10 +33,14 @@ def locate_cmd(
     samples1d: Annotated[int, typer.Option(help="Aperture diameter of the views used.")] = 11,
     radii: Annotated[tuple[float, float], typer.Option(
         help="Particle-image radius MIN MAX, object mm.")] = (0.01, 2.0),
-    focal_length_mm: Annotated[float, typer.Option(
-        help="Main-lens focal length for the cluster size threshold, mm.")] = 105.0,
-    f_number: Annotated[float, typer.Option(help="Main-lens f-number (cluster threshold).")]
-    = 4.0,
+    focal_length_mm: Annotated[float | None, typer.Option(
+        help="Main-lens focal length for the clustering planes and size threshold, mm "
+        "(default: the camera's).")] = None,
+    f_number: Annotated[float | None, typer.Option(
+        help="Main-lens f-number for the cluster size threshold (default: the camera's).")]
+    = None,
+    magnification: Annotated[float | None, typer.Option(
+        help="Nominal magnification, negative (default: the camera's).")] = None,
     eccentricity: Annotated[tuple[float, float], typer.Option(
         help="Particle-image eccentricity MIN MAX.")] = (0.0, 0.8),
     threshold_window: Annotated[int, typer.Option(
@@ -50,6 +52,8 @@ def locate_cmd(
     = (math.inf, math.inf),
     background: Annotated[Path | None, typer.Option(
         help="Background image: views are divided by its views.")] = None,
+    dark: Annotated[Path | None, typer.Option(
+        "--dark", help="Dark frame subtracted from RAW and from the background.")] = None,
     centroid: Annotated[str, typer.Option(
         help="Particle-image centroid: weighted (default) or binary (the seed's).")]
     = "weighted",
@@ -63,7 +67,9 @@ def locate_cmd(
         "--deblend/--no-deblend",
         help="Re-measure merged particle images as unions of discs and locate the "
         "particles hidden in them (off: the seed's method).")] = True,
-    camera: Annotated[Path | None, typer.Option("--camera", help="Camera TOML.")] = None,
+    camera: Annotated[Path | None, typer.Option(
+        "--camera", help="Camera TOML (default: the calibration's or the MLA file's).")]
+    = None,
     images_out: Annotated[Path | None, typer.Option(
         "--images", help="Also write every particle image of every view (.csv/.parquet).")]
     = None,
@@ -72,6 +78,9 @@ def locate_cmd(
     seed: Annotated[int, typer.Option(help="Random state of k-means.")] = 0,
 ) -> None:
     """Locate particles in 3D: position, in-plane size and shape, confidence (seed Ch. V)."""
+    from plenoptrack.io import read_image, write_table
+    from plenoptrack.locate.perspective import LocateParams, frame_views, locate_views
+
     if method != "perspective":
         raise PlenoptrackError(f"--method {method!r} is not available (perspective)")
     check_output(out)
@@ -83,22 +92,30 @@ def locate_cmd(
         raise PlenoptrackError(f"--size-method must be contrast or otsu, got {size_method!r}")
     params = LocateParams(
         z_lim_mm=z_lim, samples1d=samples1d, radii_mm=radii, focal_length_mm=focal_length_mm,
-        f_number=f_number, eccentricity=eccentricity, threshold_window_px=threshold_window,
+        f_number=f_number, magnification=magnification, eccentricity=eccentricity,
+        threshold_window_px=threshold_window,
         cluster_planes=cluster_planes, min_views=min_views, restrict_shape=restrict_shape,
         centroid=centroid, size_method=size_method, split_merged=split_merged,
         deblend=deblend, seed=seed)
     params.validate()
-    grid, cam = load_grid_camera(mla, camera)
-    cal = CalibrationFile.load(calibration, grid)
+    inp = load_inputs(mla, camera=camera, calibration=calibration)
+    grid, cam, cal = inp.grid, inp.camera, inp.calibration
+    try:
+        params = params.with_optics(cam)
+    except PlenoptrackError as exc:
+        raise PlenoptrackError(exc.reason, inp.camera_source) from None
     img = read_image(raw)
     grid.check_image(img, raw)
-    bg = None
+    bg = dk = None
     if background is not None:
         bg = read_image(background)
         grid.check_image(bg, background)
+    if dark is not None:
+        dk = read_image(dark)
+        grid.check_image(dk, dark)
     try:
         views = frame_views(img, grid, samples1d=samples1d, camera=cam, background=bg,
-                            raw_path=raw)
+                            dark=dk, raw_path=raw)
         res = locate_views(views, cal.model, params=params)
     except PlenoptrackError as exc:
         raise PlenoptrackError(exc.reason, exc.path or raw) from None
@@ -110,8 +127,11 @@ def locate_cmd(
 
         plot_particles(plot, views, res.particles, model=cal.model)
     i = res.info
+    o = i["optics"]
     typer.echo(f"{i['n_particles']} particles from {i['n_images']} particle images "
-               f"({i['n_unassigned']} unassigned) in {i['t_total_s']:.2f} s -> {out}")
+               f"({i['n_unassigned']} unassigned) in {i['t_total_s']:.2f} s -> {out} "
+               f"(optics: F {o['focal_length_mm']:g} mm f/{o['f_number']:g}, "
+               f"M {o['magnification']:g})")
 
 
 def register(app: typer.Typer) -> None:

@@ -12,10 +12,6 @@ from typing import Annotated
 import typer
 
 from plenoptrack.cli.common import check_output, load_camera
-from plenoptrack.errors import PlenoptrackError
-from plenoptrack.io import read_image
-from plenoptrack.mla.calibrate import calibrate_white
-from plenoptrack.mla.grid import MicrolensGrid
 
 mla_app = typer.Typer(
     name="mla",
@@ -33,7 +29,8 @@ class LayoutChoice(StrEnum):
 
 @mla_app.command("calibrate")
 def calibrate(
-    white: Annotated[Path, typer.Argument(help="White (flat-field) image.")],
+    white: Annotated[list[Path], typer.Argument(
+        help="White (flat-field) image; several exposures are averaged.")],
     output: Annotated[Path, typer.Option("--output", "-o", help="Output MLA JSON file.")],
     dark: Annotated[
         Path | None, typer.Option("--dark", help="Dark frame subtracted from the white image.")
@@ -48,19 +45,28 @@ def calibrate(
     """Find the micro-image lattice of a white image and write it as MLA JSON.
 
     Layout, pitch, rotation and offset are detected automatically; every micro-image
-    fully on the sensor inside the lit array area is kept.
+    fully on the sensor inside the lit array area is kept. Several white images (WHITE
+    WHITE2 ...) are averaged first. The camera description (--camera) is stored in the
+    MLA file, so later verbs need not be given it again.
     """
+    from plenoptrack.errors import PlenoptrackError
+    from plenoptrack.io import read_image, read_mean_image
+    from plenoptrack.mla.calibrate import calibrate_white
+
     check_output(output)
     cam = load_camera(camera)
-    img = read_image(white)
+    img = read_mean_image(white)
     dk = None
     if dark is not None:
         dk = read_image(dark)
         if dk.shape != img.shape:
             raise PlenoptrackError(
                 f"dark frame is {dk.shape[1]}x{dk.shape[0]} px but the white image "
-                f"{white} is {img.shape[1]}x{img.shape[0]} px", dark)
-    grid = calibrate_white(img, dark=dk, camera=cam, layout=layout.value, source=white)
+                f"{white[0]} is {img.shape[1]}x{img.shape[0]} px", dark)
+    source = white[0] if len(white) == 1 else f"{white[0]} (+{len(white) - 1} averaged)"
+    grid = calibrate_white(img, dark=dk, camera=cam, layout=layout.value, source=source)
+    if len(white) > 1:
+        grid.meta["averaged_whites"] = [str(w) for w in white]
     if dark is not None:
         grid.meta["dark"] = str(dark)
     grid.save(output)
@@ -85,6 +91,8 @@ def export(
 ) -> None:
     """Write the micro-image centres: columns ``x_px,y_px`` (model centres) first, then
     ``i,j,measured_x_px,measured_y_px,brightness``."""
+    from plenoptrack.mla.grid import MicrolensGrid
+
     check_output(output)
     grid = MicrolensGrid.load(mla)
     grid.export_csv(output)

@@ -11,18 +11,16 @@ columns, y with rows, z away from the camera, from the nominal focal plane).
 from __future__ import annotations
 
 import math
-from dataclasses import replace
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
-import numpy as np
-import pandas as pd
 import typer
 
-from plenoptrack.camera import Camera
 from plenoptrack.cli.common import check_output, progress
 from plenoptrack.errors import PlenoptrackError
-from plenoptrack.io import atomic_path, write_tiff
+
+if TYPE_CHECKING:  # imported where used (start-up time)
+    from plenoptrack.camera import Camera
 
 sim_app = typer.Typer(
     name="simulate",
@@ -53,6 +51,9 @@ def _truth_path(out: Path, truth: Path | None, suffix: str) -> Path:
 def _render_and_write(cam: Camera, scene, out: Path, truth_path: Path, key: str, *, seed: int,
                       noise: bool, rays: int, exposure: float, tilt=(0.0, 0.0),
                       shift=(0.0, 0.0, 0.0)) -> None:
+    import numpy as np
+
+    from plenoptrack.io import atomic_path, write_tiff
     from plenoptrack.simulate import render
 
     check_output(out)
@@ -77,6 +78,8 @@ def _render_and_write(cam: Camera, scene, out: Path, truth_path: Path, key: str,
 
 
 def _load(camera: Path) -> Camera:
+    from plenoptrack.camera import Camera
+
     return Camera.from_toml(camera)
 
 
@@ -91,12 +94,20 @@ def camera_cmd(
     height_px: Annotated[int | None, typer.Option(help="Sensor height, px.")] = None,
     magnification: Annotated[float, typer.Option(help="Nominal magnification (negative).")]
     = -0.5,
+    focal_length_mm: Annotated[float, typer.Option(help="Main-lens focal length, mm.")]
+    = 105.0,
+    f_number: Annotated[float, typer.Option(help="Main-lens f-number.")] = 4.0,
     distortion_k1: Annotated[float, typer.Option(help="Radial distortion k1.")] = 0.0,
     distortion_k2: Annotated[float, typer.Option(help="Radial distortion k2.")] = 0.0,
     offset_mm: Annotated[tuple[float, float], typer.Option(
         help="Microlens (0, 0) position from the optical axis, mm.")] = (0.0, 0.0),
 ) -> None:
-    """Write a camera TOML for simulations (the seed optics on a chosen sensor)."""
+    """Write a camera TOML for simulations (the seed optics on a chosen sensor; the main
+    lens may be changed)."""
+    from dataclasses import replace
+
+    from plenoptrack.camera import Camera
+    from plenoptrack.io import atomic_path
     from plenoptrack.simulate import seed_camera
 
     lay = {"hex": "hexagonal", "hexagonal": "hexagonal", "rect": "rectangular",
@@ -107,6 +118,9 @@ def camera_cmd(
         raise PlenoptrackError(f"--preset must be small or seed, got {preset!r}")
     if not magnification < 0:
         raise PlenoptrackError(f"--magnification must be negative, got {magnification}")
+    for name, v in (("--focal-length-mm", focal_length_mm), ("--f-number", f_number)):
+        if not (math.isfinite(v) and v > 0):
+            raise PlenoptrackError(f"{name} must be a positive number, got {v}")
     for name, v in (("--rotation-deg", rotation_deg), ("--distortion-k1", distortion_k1),
                     ("--distortion-k2", distortion_k2), ("--offset-mm", offset_mm[0]),
                     ("--offset-mm", offset_mm[1])):
@@ -123,8 +137,8 @@ def camera_cmd(
         sensor=replace(cam.sensor, width_px=w, height_px=h),
         microlens_array=replace(cam.microlens_array, rotation_deg=rotation_deg,
                                 offset_x_mm=offset_mm[0], offset_y_mm=offset_mm[1]),
-        main_lens=replace(cam.main_lens, distortion_k1=distortion_k1,
-                          distortion_k2=distortion_k2),
+        main_lens=replace(cam.main_lens, focal_length_mm=focal_length_mm, f_number=f_number,
+                          distortion_k1=distortion_k1, distortion_k2=distortion_k2),
     )
     cam = Camera.from_dict(cam.to_dict())  # validate
     check_output(output)
@@ -201,6 +215,10 @@ def targets_cmd(
     """A calibration series: one card per depth (a traverse along the camera axis; the rig
     pose --tilt-deg/--shift-mm is the same for all) plus OUT_DIR/targets.csv (file,z_mm)
     for `plenoptrack calibrate fit`."""
+    import numpy as np
+    import pandas as pd
+
+    from plenoptrack.io import atomic_path
     from plenoptrack.simulate import DotCard
 
     if planes < 1:
@@ -249,6 +267,8 @@ def particles_cmd(
     exposure: ExposureOpt = 0.7,
 ) -> None:
     """Field of opaque spheres; truth: x_mm, y_mm, z_mm, diameter_mm (+ camera frame)."""
+    import pandas as pd
+
     from plenoptrack.io import read_table
     from plenoptrack.simulate import Rig, SphereField, random_spheres
 

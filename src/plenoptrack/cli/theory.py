@@ -9,7 +9,6 @@ from typing import Annotated
 
 import typer
 
-from plenoptrack.camera import Camera, resolution
 from plenoptrack.errors import PlenoptrackError
 
 
@@ -34,6 +33,8 @@ def theory(
     Options given on the command line override the camera file. Lengths in mm; z is
     relative to the nominal focal plane, positive away from the camera.
     """
+    from plenoptrack.camera import Camera, resolution
+
     base = Camera.from_toml(camera) if camera is not None else Camera()
     vals = {
         "focal_length_mm": (focal_length_mm, base.main_lens.focal_length_mm),

@@ -146,8 +146,8 @@ class ViewGeometry:
         """
         cam = self.require_camera()
         try:
-            radius = 0.5 * cam.aperture_diameter_mm * cam._need(
-                "microlens_array", "focal_length_mm") / cam.optics.l_i / cam._need(
+            radius = 0.5 * cam.aperture_diameter_mm * cam.need(
+                "microlens_array", "focal_length_mm") / cam.optics.l_i / cam.need(
                 "sensor", "pixel_pitch_mm")
         except PlenoptrackError:
             return -self.offsets_px * cam.uv_per_pixel_mm
@@ -347,12 +347,15 @@ def decode_white(white: np.ndarray | str | os.PathLike, grid: MicrolensGrid, *,
                  offsets_px: np.ndarray | None = None,
                  samples1d: int = DEFAULT_SAMPLES1D,
                  white_threshold: float = DEFAULT_WHITE_THRESHOLD,
-                 white_path: str | os.PathLike | None = None) -> WhiteField:
+                 dark: np.ndarray | str | os.PathLike | None = None,
+                 white_path: str | os.PathLike | None = None,
+                 dark_path: str | os.PathLike | None = None) -> WhiteField:
     """Decode a white (background) image once, for :func:`decode` ``white=`` of a
     sequence of frames (a real experiment has one background for thousands of frames).
 
-    Parameters as :func:`decode`; ``decode(raw, grid, white=decode_white(w, grid))``
-    gives the same light field as ``decode(raw, grid, white=w)``.
+    Parameters as :func:`decode` (``dark`` is subtracted from the white image);
+    ``decode(raw, grid, white=decode_white(w, grid, dark=d), dark=d)`` gives the same
+    light field as ``decode(raw, grid, white=w, dark=d)``.
 
     Raises
     ------
@@ -366,6 +369,11 @@ def decode_white(white: np.ndarray | str | os.PathLike, grid: MicrolensGrid, *,
     white_arr, wp = _as_image(white, "white image")
     white_path = white_path if white_path is not None else wp
     grid.check_image(white_arr, white_path)
+    if dark is not None:
+        dark_arr, dp = _as_image(dark, "dark frame")
+        grid.check_image(dark_arr, dark_path if dark_path is not None else dp)
+        white_arr = np.asarray(white_arr, dtype=np.float32) - np.asarray(dark_arr,
+                                                                           dtype=np.float32)
     centres = grid.centres_px
     wsamp = sample_image(white_arr, centres, offs)
     ref_s = sample_image(white_arr, centres, np.zeros((1, 2)))[0]
@@ -432,8 +440,9 @@ def decode(
         white is below ``white_threshold`` times its reference level (the median of
         the central view's white samples) are set to NaN, never divided by ~0.
     dark : ndarray (H, W) or path, optional
-        Dark frame subtracted from ``raw`` before sampling (the white image is used
-        as given).
+        Dark frame subtracted from ``raw`` before sampling, and from ``white`` when that
+        is an image: the flat field is ``(raw - dark) / (white - dark)`` (a pre-decoded
+        :class:`WhiteField` is used as it was decoded, see :func:`decode_white`).
     white_threshold : float
         Relative white level below which samples are invalid (default 0.1).
     camera : Camera, optional
@@ -461,6 +470,7 @@ def decode(
     offs = _checked_offsets(grid, offsets_px, samples1d)
     img = raw_arr
     meta: dict[str, Any] = {"raw": None if raw_path is None else str(raw_path)}
+    dark_arr = None
     if dark is not None:
         dark_arr, dp = _as_image(dark, "dark frame")
         dark_path = dark_path if dark_path is not None else dp
@@ -482,7 +492,7 @@ def decode(
             white_path = white_path if white_path is not None else wf.path
         else:
             wf = decode_white(white, grid, offsets_px=offs, white_threshold=white_threshold,
-                              white_path=white_path)
+                              dark=dark_arr, white_path=white_path, dark_path=dark_path)
             white_path = wf.path
         with np.errstate(divide="ignore", invalid="ignore"):
             np.divide(samples, wf.samples, out=samples)

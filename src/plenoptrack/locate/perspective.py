@@ -33,7 +33,7 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -42,7 +42,7 @@ from scipy.spatial import cKDTree
 
 from plenoptrack.calibration.fit import CalibrationFile
 from plenoptrack.calibration.model import LightFieldModel
-from plenoptrack.camera import Camera, ThinLens
+from plenoptrack.camera import Camera, ThinLens, choose_camera
 from plenoptrack.errors import PlenoptrackError
 from plenoptrack.lightfield import Views, decode, perspective_views
 from plenoptrack.lightfield.decode import WhiteField
@@ -78,8 +78,13 @@ class LocateParams:
         Aperture diameter of the views used, in view offsets (seed ``samples1D``, 11).
     radii_mm : (float, float)
         Accepted particle-image radius, object space mm (seed ``radii``, 0.01-2).
-    focal_length_mm, f_number : float
-        Main lens, for the cluster size threshold (seed ``F`` 105, ``Fnum`` 4).
+    focal_length_mm, f_number, magnification : float or None
+        Main-lens focal length (mm), f-number and nominal magnification (negative), for
+        the clustering planes (thin-lens alpha of each plane, Hall (2019) Eq. 14) and
+        the cluster size threshold (Eq. 15). None (default): the camera's value (the
+        camera file the grid or calibration was made with); a value given here
+        overrides it. (The seed's Table 10 defaults, ``F`` 105 mm and ``Fnum`` 4, were
+        its own lens: a fixed default gives wrong planes for every other lens.)
     eccentricity : (float, float)
         Accepted particle-image eccentricity (seed 0-0.8).
     threshold_window_px : int
@@ -121,8 +126,9 @@ class LocateParams:
     z_lim_mm: tuple[float, float] | None = None
     samples1d: int = 11
     radii_mm: tuple[float, float] = (0.01, 2.0)
-    focal_length_mm: float = 105.0
-    f_number: float = 4.0
+    focal_length_mm: float | None = None
+    f_number: float | None = None
+    magnification: float | None = None
     eccentricity: tuple[float, float] = (0.0, 0.8)
     threshold_window_px: int = 100
     cluster_planes: int = 10
@@ -150,13 +156,41 @@ class LocateParams:
         if self.threshold_window_px < 3:
             raise PlenoptrackError(f"--threshold-window must be >= 3 px, got "
                                    f"{self.threshold_window_px}")
-        if not (self.focal_length_mm > 0 and self.f_number > 0):
-            raise PlenoptrackError("--focal-length-mm and --f-number must be positive")
+        for name in ("focal_length_mm", "f_number"):
+            val = getattr(self, name)
+            if val is not None and not (math.isfinite(val) and val > 0):
+                raise PlenoptrackError(f"{name} must be positive, got {val}")
+        m = self.magnification
+        if m is not None and not (math.isfinite(m) and m < 0):
+            raise PlenoptrackError(f"magnification must be negative (the image is inverted), "
+                                   f"got {m}")
         if self.centroid not in ("weighted", "binary"):
             raise PlenoptrackError(f"--centroid must be weighted or binary, got "
                                    f"{self.centroid!r}")
         if self.z_lim_mm is not None and not (self.z_lim_mm[0] < self.z_lim_mm[1]):
             raise PlenoptrackError(f"--z-lim must satisfy MIN < MAX, got {self.z_lim_mm}")
+
+    def with_optics(self, camera: Camera) -> LocateParams:
+        """These parameters with every unset optics value taken from ``camera``.
+
+        Raises
+        ------
+        PlenoptrackError
+            When a value is neither set here nor in the camera.
+        """
+        vals = {}
+        for name, key in (("focal_length_mm", "focal_length_mm"), ("f_number", "f_number"),
+                          ("magnification", "magnification")):
+            v = getattr(self, name)
+            if v is None:
+                v = getattr(camera.main_lens, key)
+            if v is None:
+                raise PlenoptrackError(f"locating needs the main-lens {key}: give it in the "
+                                       f"camera file ([main_lens] {key}) or as a parameter")
+            vals[name] = float(v)
+        out = replace(self, **vals)
+        out.validate()
+        return out
 
 
 @dataclass
@@ -195,6 +229,7 @@ def locate(
     *,
     camera: Camera | None = None,
     background: np.ndarray | WhiteField | None = None,
+    dark: np.ndarray | None = None,
     params: LocateParams | None = None,
     raw_path=None,
 ) -> LocateResult:
@@ -209,14 +244,19 @@ def locate(
     calibration : CalibrationFile or LightFieldModel
         Volumetric calibration (DLFC, VDW or thin lens).
     camera : Camera, optional
-        Optics for the views' mm coordinates (default the grid's).
+        Optics for the views' mm coordinates and the optics defaults of ``params``.
+        Default: the camera the calibration was fitted with, else the grid's (they must
+        agree where both are set, :func:`plenoptrack.camera.choose_camera`).
     background : ndarray (H, W) or WhiteField, optional
         Background (flat-field) image: the views are divided by its views (seed
         ``backgroundNormalization``). For a sequence of frames decode it once with
         :func:`plenoptrack.lightfield.decode.decode_white` (same ``samples1d``) and pass
         that: the same result, 0.1-0.4 s less per frame.
+    dark : ndarray (H, W), optional
+        Dark frame, subtracted from the frame (and from an undecoded background).
     params : LocateParams, optional
-        Table 10 parameters (defaults as the seed, see :class:`LocateParams`).
+        Table 10 parameters (defaults as the seed, see :class:`LocateParams`; optics
+        values left unset come from the camera).
 
     Returns
     -------
@@ -224,24 +264,29 @@ def locate(
     """
     params = params or LocateParams()
     params.validate()
+    stored = [(grid.camera, "the MLA file")]
     if isinstance(calibration, CalibrationFile):
         calibration.check_grid(grid)
+        stored.insert(0, (calibration.camera, "the calibration"))
+    camera, _ = choose_camera(camera, stored)
     views = frame_views(raw, grid, samples1d=params.samples1d, camera=camera,
-                        background=background, raw_path=raw_path)
+                        background=background, dark=dark, raw_path=raw_path)
     return locate_views(views, _model_of(calibration), params=params)
 
 
 def frame_views(raw: np.ndarray, grid: MicrolensGrid, *, samples1d: int = 11,
                 camera: Camera | None = None,
                 background: np.ndarray | WhiteField | None = None,
+                dark: np.ndarray | None = None,
                 raw_path=None) -> Views:
     """The perspective views a frame is located in (step 1 of :func:`locate`): checked
-    against the grid, decoded with ``samples1d``, divided by the background's views."""
+    against the grid, dark-subtracted, decoded with ``samples1d``, divided by the
+    background's views."""
     grid.check_image(raw, raw_path)
     if background is not None and not isinstance(background, WhiteField):
         grid.check_image(background, "background image")
     cam = camera if camera is not None else grid.camera
-    lf = decode(raw, grid, samples1d=samples1d, white=background, camera=cam,
+    lf = decode(raw, grid, samples1d=samples1d, white=background, dark=dark, camera=cam,
                 raw_path=raw_path)
     return perspective_views(lf)
 
@@ -280,6 +325,9 @@ def locate_views(views: Views, model: LightFieldModel, *,
     t0 = time.perf_counter()
     info: dict[str, Any] = {}
     cam = views.require_camera()
+    params = params.with_optics(cam)
+    info["optics"] = {"focal_length_mm": params.focal_length_mm,
+                      "f_number": params.f_number, "magnification": params.magnification}
     z_lo, z_hi = _depth_limits(model, params.z_lim_mm)
     n_v = views.n_views
     uv_views = views.uv_mm
@@ -293,7 +341,7 @@ def locate_views(views: Views, model: LightFieldModel, *,
     info["t_segment_s"] = time.perf_counter() - t0
     images = images.reset_index(drop=True)
     images["deblended"] = False
-    lens = ThinLens(params.focal_length_mm, cam._need("main_lens", "magnification"))
+    lens = ThinLens(params.focal_length_mm, params.magnification)
     z_planes = np.linspace(z_lo, z_hi, params.cluster_planes)
     alphas = np.asarray(lens.alpha_from_z(z_planes), dtype=float)
     if not (np.all(np.isfinite(alphas)) and np.all(alphas > 0)):
@@ -320,7 +368,7 @@ def locate_views(views: Views, model: LightFieldModel, *,
     res = ctx.res
     # virtual particles of merged images first: a duplicate pair may be one of them and
     # the particle it hides
-    mag = float(cam._need("main_lens", "magnification"))
+    mag = params.magnification
     info["n_merged_ghosts_removed"] = _drop_merged_ghosts(st, ctx, mag)
     info["n_duplicates_removed"] = _drop_duplicates(st, ctx, mag)
     if info["n_duplicates_removed"]:  # the survivor may take its double's images
@@ -809,7 +857,7 @@ def _tables(images, members, owner, keep, tri, model, views, res, n_v, z_lo, z_h
     bb = np.maximum(images.bbox_r1 - images.bbox_r0, images.bbox_c1 - images.bbox_c0)
     bb = bb.to_numpy(float)
     largest = np.nanmax(np.where(used, bb[np.maximum(m, 0)], np.nan), axis=1)
-    mag = abs(float(views.require_camera()._need("main_lens", "magnification")))
+    mag = abs(params.magnification)
     size_mm = 0.5 * largest * views.step_mm / mag * 1.6 + 2 * views.step_mm / mag
     shapes = measure_shapes(views, model, xyz, used, size_mm=size_mm, dark=dark,
                             method=params.size_method)

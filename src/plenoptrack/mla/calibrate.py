@@ -239,6 +239,11 @@ def _dark_reason(img: np.ndarray) -> str | None:
 
 
 # ------------------------------------------------------------------ detection
+#: least power of a spectral peak, relative to the strongest, to be the lattice's first
+#: order (harmonics aliased from above the Nyquist frequency stay below 1 %)
+FIRST_ORDER_MIN_POWER = 0.05
+
+
 @dataclass
 class _Lattice:
     layout: str
@@ -342,7 +347,17 @@ def _detect_lattice(img: np.ndarray, layout: str | None, source) -> _Lattice:
     pidx = np.flatnonzero(peaks)
     pk = np.array([refine(int(q)) for q in pidx])
     pp = masked.flat[pidx]
-    k1 = refine(i0)
+    # the first order is the lowest-frequency strong peak, not always the strongest: where
+    # the micro-images nearly fill their cells (f-number matched; e.g. a 50 mm f/2.8 lens
+    # behind the seed's f/4 microlenses: 13.3 px discs on a 14 px hexagonal pitch) the
+    # disc's transform is near its first zero at the first order, and the second order
+    # (pitch / sqrt(3), turned 30 deg) is 3x stronger
+    mags = np.linalg.norm(pk, axis=1)
+    strong = pp >= FIRST_ORDER_MIN_POWER * p1
+    lowest = strong & (mags < 1.05 * mags[strong].min())
+    q1 = np.flatnonzero(lowest)[np.argmax(pp[lowest])]
+    k1 = pk[q1]
+    p1 = float(pp[q1])
     n1 = float(np.linalg.norm(k1))
 
     def find(angle_deg: float, mag_lo: float, mag_hi: float) -> tuple[float, np.ndarray | None]:

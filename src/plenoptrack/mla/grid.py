@@ -179,7 +179,7 @@ class MicrolensGrid:
     def sensor_px_to_mm(self, points_px: np.ndarray) -> np.ndarray:
         """Sensor pixel coordinates -> sensor-plane mm relative to the sensor centre."""
         cam = self.require_camera()
-        p = cam._need("sensor", "pixel_pitch_mm")
+        p = cam.need("sensor", "pixel_pitch_mm")
         return (np.asarray(points_px, dtype=float) - self.sensor_centre_px) * p
 
     def lens_positions_mm(self) -> np.ndarray:

@@ -54,13 +54,13 @@ class Rig:
     def from_camera(cls, camera: Camera) -> Rig:
         if not isinstance(camera, Camera):
             raise PlenoptrackError(f"expected a Camera, got {type(camera).__name__}")
-        pp = camera._need("sensor", "pixel_pitch_mm")
-        w = camera._need("sensor", "width_px")
-        h = camera._need("sensor", "height_px")
-        pitch = camera._need("microlens_array", "pitch_mm")
-        f_mu = camera._need("microlens_array", "focal_length_mm")
-        layout = camera._need("microlens_array", "layout")
-        camera._need("main_lens", "f_number")
+        pp = camera.need("sensor", "pixel_pitch_mm")
+        w = camera.need("sensor", "width_px")
+        h = camera.need("sensor", "height_px")
+        pitch = camera.need("microlens_array", "pitch_mm")
+        f_mu = camera.need("microlens_array", "focal_length_mm")
+        layout = camera.need("microlens_array", "layout")
+        camera.need("main_lens", "f_number")
         optics = camera.optics
         theta = math.radians(camera.microlens_array.rotation_deg)
         a1 = pitch * np.array([math.cos(theta), math.sin(theta)])
