@@ -350,3 +350,37 @@ def test_real_rectangular_camera(cwi_dir):
     half = np.round(c + 0.5 * (grid.basis_px[0] + grid.basis_px[1])).astype(int)
     ok = (half[:, 0] < white.shape[1]) & (half[:, 1] < white.shape[0])
     assert white[cc[:, 1], cc[:, 0]].mean() > 3 * white[half[ok, 1], half[ok, 0]].mean()
+
+
+def test_cli_averages_several_white_images(tmp_path):
+    """Four noisy exposures averaged: the same lattice as the noise-free white, and the
+    per-lens measurements scatter about half as much as from one exposure (photon noise
+    averages as 1/sqrt(n)); images of another size are refused, naming the file."""
+    import tifffile
+
+    cam, clean, truth = sim("hexagonal")
+    names = []
+    for k in range(4):
+        noisy = render(cam, White(), rays_per_pixel=16, seed=100 + k, exposure=0.05).image
+        names.append(tmp_path / f"white_{k}.tif")
+        tifffile.imwrite(names[-1], np.round(noisy).astype(np.uint16))
+    one, four = tmp_path / "one.json", tmp_path / "four.json"
+    assert run("mla", "calibrate", str(names[0]), "-o", str(one)).returncode == 0
+    r = run("mla", "calibrate", *map(str, names), "-o", str(four))
+    assert r.returncode == 0, r.stderr
+    g1, g4 = MicrolensGrid.load(one), MicrolensGrid.load(four)
+    assert g4.meta["averaged_whites"] == [str(n) for n in names]
+    k, err = match(g4, truth)
+    assert rms(err) <= 0.05
+    t = truth[["x_px", "y_px"]].to_numpy()
+
+    def scatter(g):
+        _, kk = cKDTree(t).query(g.centres_px)
+        return rms(g.measured_px - t[kk])
+
+    assert scatter(g4) < 0.7 * scatter(g1)
+    tifffile.imwrite(tmp_path / "small.tif", np.zeros((H - 2, W), np.uint16))
+    r = run("mla", "calibrate", str(names[0]), str(tmp_path / "small.tif"), "-o",
+            str(tmp_path / "bad.json"))
+    assert r.returncode == 2 and "small.tif" in r.stderr and "one size" in r.stderr
+    assert not (tmp_path / "bad.json").exists()

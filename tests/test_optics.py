@@ -177,6 +177,49 @@ def chain(tmp_path_factory):
     return d
 
 
+@pytest.fixture(scope="module")
+def reference(chain):
+    """``locate`` and ``calibrate check`` with the camera only in the calibration file
+    (written to p_cal.csv and dots.csv) and their output lines."""
+    d = chain
+
+    def sh(*args):
+        with pytest.raises(SystemExit) as exc:
+            main([str(a) for a in args])
+        assert exc.value.code == 0, args
+
+    sh("calibrate", "check", d / "cal.json", d / "held.tif", "--z-mm", 3, "-m", d / "mla.json",
+       "--white", d / "white.tif", "-o", d / "dots.csv")
+    sh("locate", d / "frame.tif", "-m", d / "mla.json", "-c", d / "cal.json", "--background",
+       d / "white.tif", "-o", d / "p_cal.csv")
+    return pd.read_csv(d / "p_cal.csv"), pd.read_csv(d / "dots.csv")
+
+
+@pytest.fixture(scope="module")
+def darkened(chain):
+    """The frame, white image, held-out card and target cards recorded with a 300-count
+    offset with fixed-pattern noise (``*_d.tif``, ``cards_d/``), and the dark frame."""
+    import tifffile
+
+    from plenoptrack.io import read_image
+
+    d = chain
+    rng = np.random.default_rng(1)
+    shape = read_image(d / "frame.tif").shape
+    dark = np.round(300.0 + rng.normal(0.0, 5.0, shape)).clip(0).astype(np.uint16)
+    tifffile.imwrite(d / "dark.tif", dark)
+    for name in ("frame", "white", "held"):
+        img = read_image(d / f"{name}.tif")
+        tifffile.imwrite(d / f"{name}_d.tif", (img + dark).astype(np.uint16))
+    cards = pd.read_csv(d / "cards" / "targets.csv")
+    (d / "cards_d").mkdir(exist_ok=True)
+    for f in cards.file:
+        img = read_image(d / "cards" / f)
+        tifffile.imwrite(d / "cards_d" / f, (img + dark).astype(np.uint16))
+    cards.to_csv(d / "cards_d" / "targets.csv", index=False)
+    return d
+
+
 def test_calibration_file_keeps_the_camera_it_was_fitted_with(chain):
     cal = json.loads((chain / "cal.json").read_text())
     assert Camera.from_dict(cal["camera"]) == Camera.from_toml(chain / "cam.toml")
@@ -187,17 +230,14 @@ def test_calibration_file_keeps_the_camera_it_was_fitted_with(chain):
     assert len(fps) == 1
 
 
-def test_camera_only_in_the_calibration_file(chain, capsys):
+def test_camera_only_in_the_calibration_file(chain, reference, capsys):
     d = chain
-    out = ok(capsys, "calibrate", "check", d / "cal.json", d / "held.tif", "--z-mm", 3,
-             "-m", d / "mla.json", "--white", d / "white.tif", "-o", d / "dots.csv")
-    t = pd.read_csv(d / "dots.csv")
+    p, t = reference
     dz = Camera.from_toml(d / "cam.toml").resolution().dz_mm
-    assert len(t) >= 16 and np.sqrt(np.mean(t.dz_mm ** 2)) <= 0.04 * dz, out
+    assert len(t) >= 16 and np.sqrt(np.mean(t.dz_mm ** 2)) <= 0.04 * dz
     out = ok(capsys, "locate", d / "frame.tif", "-m", d / "mla.json", "-c", d / "cal.json",
-             "--background", d / "white.tif", "-o", d / "p_cal.csv")
+             "-o", d / "p_nobg.csv")
     assert "F 50 mm f/2.8, M -0.5" in out
-    p = pd.read_csv(d / "p_cal.csv")
     s = score_particles(p, pd.read_csv(d / "frame_truth.csv"))
     assert s.n_matched >= 8 and s.ghosts == 0.0
     assert s.summary["sigma_z_mm"] <= 0.05 * dz
@@ -209,27 +249,27 @@ def test_camera_only_in_the_calibration_file(chain, capsys):
     assert {"u", "v", "u_px", "v_px"} <= set(index.columns)
 
 
-def test_camera_only_in_the_mla_file_gives_the_same_particles(chain, capsys):
+def test_camera_only_in_the_mla_file_gives_the_same_particles(chain, reference, capsys):
     d = chain
     ok(capsys, "locate", d / "frame.tif", "-m", d / "mla_cam.json", "-c",
        d / "cal_nocam.json", "--background", d / "white.tif", "-o", d / "p_mla.csv")
-    pd.testing.assert_frame_equal(pd.read_csv(d / "p_mla.csv"), pd.read_csv(d / "p_cal.csv"))
+    pd.testing.assert_frame_equal(pd.read_csv(d / "p_mla.csv"), reference[0])
     ok(capsys, "calibrate", "check", d / "cal_nocam.json", d / "held.tif", "--z-mm", 3,
        "-m", d / "mla_cam.json", "-o", d / "dots_mla.csv")
 
 
-def test_lens_options_override_and_default_to_the_camera(chain, capsys):
+def test_lens_options_override_and_default_to_the_camera(chain, reference, capsys):
     d = chain
     ok(capsys, "locate", d / "frame.tif", "-m", d / "mla.json", "-c", d / "cal.json",
        "--background", d / "white.tif", "--focal-length-mm", 50, "--f-number", 2.8,
        "--magnification", -0.5, "-o", d / "p_true.csv")
-    pd.testing.assert_frame_equal(pd.read_csv(d / "p_true.csv"), pd.read_csv(d / "p_cal.csv"))
+    pd.testing.assert_frame_equal(pd.read_csv(d / "p_true.csv"), reference[0])
     out = ok(capsys, "locate", d / "frame.tif", "-m", d / "mla.json", "-c", d / "cal.json",
              "--background", d / "white.tif", "--f-number", 4, "-o", d / "p_f4.csv")
     assert "F 50 mm f/4, M -0.5" in out
 
 
-def test_cameras_that_disagree(chain, capsys):
+def test_cameras_that_disagree(chain, reference, capsys):
     d = chain
     line = fails(capsys, "locate", d / "frame.tif", "-m", d / "mla_f4.json", "-c",
                  d / "cal.json", "-o", d / "x.csv", match="disagree")
@@ -243,7 +283,7 @@ def test_cameras_that_disagree(chain, capsys):
     # --camera settles it (and overrides both files)
     ok(capsys, "locate", d / "frame.tif", "-m", d / "mla_f4.json", "-c", d / "cal.json",
        "--camera", d / "cam.toml", "--background", d / "white.tif", "-o", d / "p_cam.csv")
-    pd.testing.assert_frame_equal(pd.read_csv(d / "p_cam.csv"), pd.read_csv(d / "p_cal.csv"))
+    pd.testing.assert_frame_equal(pd.read_csv(d / "p_cam.csv"), reference[0])
     # a --camera that differs from the calibration's is used, with a warning
     code, out, err = run(capsys, "locate", d / "frame.tif", "-m", d / "mla.json", "-c",
                          d / "cal.json", "--camera", d / "cam_f4.toml", "-o", d / "p_w.csv")
@@ -267,3 +307,30 @@ def test_no_camera_anywhere(chain, capsys):
        d / "ref_px.tif")
     fails(capsys, "refocus", d / "frame.tif", "-m", d / "mla.json", "--z-mm", 1.0, "-o",
           d / "x.tif", match="camera")
+
+
+def test_dark_frame_wherever_a_white_image_goes(darkened, reference, capsys):
+    """Given the dark frame, locate and calibrate check on the offset images give what
+    the offset-free images give."""
+    d = darkened
+    ok(capsys, "locate", d / "frame_d.tif", "-m", d / "mla.json", "-c", d / "cal.json",
+       "--background", d / "white_d.tif", "--dark", d / "dark.tif", "-o", d / "p_dark.csv")
+    pd.testing.assert_frame_equal(pd.read_csv(d / "p_dark.csv"), reference[0], rtol=1e-4,
+                                  atol=1e-6)
+    ok(capsys, "calibrate", "check", d / "cal.json", d / "held_d.tif", "--z-mm", 3, "-m",
+       d / "mla.json", "--white", d / "white_d.tif", "--dark", d / "dark.tif", "-o",
+       d / "dots_dark.csv")
+    a, b = pd.read_csv(d / "dots_dark.csv"), reference[1]
+    assert len(a) == len(b)
+    np.testing.assert_allclose(a.z_mm, b.z_mm, atol=1e-4)
+
+
+def test_calibrate_fit_subtracts_the_dark_frame(darkened, capsys):
+    d = darkened
+    ok(capsys, "calibrate", "fit", d / "cards_d" / "targets.csv", "-m", d / "mla.json",
+       "--camera", d / "cam.toml", "--spacing-mm", SPACING, "--white", d / "white_d.tif",
+       "--dark", d / "dark.tif", "-o", d / "cal_dark.json", "--no-heldout")
+    a = json.loads((d / "cal_dark.json").read_text())["model"]["params"]["polynomial"]
+    b = json.loads((d / "cal.json").read_text())["model"]["params"]["polynomial"]
+    np.testing.assert_allclose(np.asarray(a["coef"]), np.asarray(b["coef"]), rtol=1e-3,
+                               atol=1e-7)
