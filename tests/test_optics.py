@@ -334,3 +334,14 @@ def test_calibrate_fit_subtracts_the_dark_frame(darkened, capsys):
     b = json.loads((d / "cal.json").read_text())["model"]["params"]["polynomial"]
     np.testing.assert_allclose(np.asarray(a["coef"]), np.asarray(b["coef"]), rtol=1e-3,
                                atol=1e-7)
+
+
+def test_theory_takes_the_optics_from_the_files(chain, capsys):
+    d = chain
+    want = Camera.from_toml(d / "cam.toml").resolution()
+    got = json.loads(ok(capsys, "theory", "-c", d / "cal.json", "--json"))
+    assert got["dz_mm"] == pytest.approx(want.dz_mm) and got["image_f_number"] == 4.2
+    got = json.loads(ok(capsys, "theory", "-m", d / "mla_f4.json", "--json"))
+    assert got["image_f_number"] == pytest.approx(75.0 / 12.5)  # l_i / D at f/4
+    fails(capsys, "theory", "-c", d / "cal.json", "-m", d / "mla_f4.json", match="disagree")
+    fails(capsys, "theory", "-m", d / "mla.json", match="theory needs")

@@ -14,6 +14,10 @@ from plenoptrack.errors import PlenoptrackError
 
 def theory(
     camera: Annotated[Path | None, typer.Option("--camera", help="Camera TOML file.")] = None,
+    mla: Annotated[Path | None, typer.Option(
+        "--mla", "-m", help="Take the optics from this MLA file.")] = None,
+    calibration: Annotated[Path | None, typer.Option(
+        "--calibration", "-c", help="Take the optics from this calibration file.")] = None,
     focal_length_mm: Annotated[
         float | None, typer.Option(help="Main-lens focal length, mm.")
     ] = None,
@@ -30,12 +34,24 @@ def theory(
 ) -> None:
     """Depth of field, depth and in-plane resolution, near/far limits (seed Eqs. 10-13).
 
-    Options given on the command line override the camera file. Lengths in mm; z is
+    Options given on the command line override the camera, which is --camera, else the
+    one a calibration (-c) was fitted with, else the MLA file's (-m). Lengths in mm; z is
     relative to the nominal focal plane, positive away from the camera.
     """
-    from plenoptrack.camera import Camera, resolution
+    from plenoptrack.camera import Camera, choose_camera, resolution
 
-    base = Camera.from_toml(camera) if camera is not None else Camera()
+    stored = []
+    if calibration is not None:
+        from plenoptrack.calibration.fit import CalibrationFile
+
+        stored.append((CalibrationFile.load(calibration).camera, calibration))
+    if mla is not None:
+        from plenoptrack.mla.grid import MicrolensGrid
+
+        stored.append((MicrolensGrid.load(mla).camera, mla))
+    explicit = Camera.from_toml(camera) if camera is not None else None
+    base, _ = choose_camera(explicit, stored)
+    base = base if base is not None else Camera()
     vals = {
         "focal_length_mm": (focal_length_mm, base.main_lens.focal_length_mm),
         "magnification": (magnification, base.main_lens.magnification),
@@ -49,7 +65,8 @@ def theory(
     missing = [k for k, v in kw.items() if v is None and k != "f_number"]
     if missing:
         opts = ", ".join("--" + k.replace("_", "-") for k in missing)
-        raise PlenoptrackError(f"theory needs {opts} (or a --camera file that gives them)")
+        raise PlenoptrackError(f"theory needs {opts} (or a --camera, -c or -m file that "
+                               "gives them)")
     if kw["magnification"] > 0:
         raise PlenoptrackError(
             f"magnification must be negative (the seed's sign convention), got "
