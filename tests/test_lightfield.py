@@ -19,17 +19,23 @@ import tifffile
 
 from plenoptrack.errors import PlenoptrackError
 from plenoptrack.lightfield import (
+    PixelShiftSampler,
     Resampler,
     ThinLensSampler,
+    alpha_from_shift,
     aperture_weights,
     decode,
     decode_views,
     focal_stack,
     perspective_views,
     refocus,
+    refocus_plane,
     sample_image,
+    shift_from_alpha,
+    shift_k,
     view_offsets,
 )
+from plenoptrack.lightfield.decode import effective_offsets
 from plenoptrack.mla import MicrolensGrid
 from plenoptrack.simulate import ideal_grid, small_camera
 
@@ -171,8 +177,9 @@ def test_decode_is_bilinear_about_the_model_centres(grid):
 
 
 def test_white_normalisation_flat_dim_samples_invalid_dark_subtracted(grid):
-    """raw = 0.4 * white + dark: normalised samples are 0.4 where the white is lit, NaN
-    (never inf) in the vignetted aperture corners and at a dead lens."""
+    """raw = 0.4 * white + dark, recorded white = white + dark: the flat field
+    (raw - dark) / (white - dark) is 0.4 where the white is lit, NaN (never inf) in the
+    vignetted aperture corners and at a dead lens."""
     k, x, y, dx, dy = disc_pixels(grid, 4.67)  # seed f/4: aperture image 9.33 px across
     gain = 1.0 + 0.3 * np.sin(k * 0.7)  # lens-to-lens variation
     white = np.zeros(grid.image_shape, np.float32)
@@ -181,7 +188,7 @@ def test_white_normalisation_flat_dim_samples_invalid_dark_subtracted(grid):
     white[y[k == dead], x[k == dead]] = 0.0
     dark = np.full(grid.image_shape, 100.0, np.float32)
     raw = 0.4 * white + dark
-    lf = decode(raw, grid, white=white, dark=dark)
+    lf = decode(raw, grid, white=white + dark, dark=dark)
     assert lf.normalised
     s = lf.samples
     assert not np.isinf(s).any()
@@ -369,13 +376,208 @@ def test_focal_stack_table_and_planes(grid):
     z = np.array([-8.0, 0.0, 8.0])
     fs = focal_stack(v, z_mm=z)
     assert fs.images.shape == (3, *v.shape) and fs.images.dtype == np.float32
-    assert list(fs.table.columns) == ["index", "alpha", "z_mm"]
+    assert list(fs.table.columns) == ["index", "shift_px", "alpha", "z_mm"]
     np.testing.assert_allclose(fs.table["z_mm"], z)
     np.testing.assert_allclose(fs.table["alpha"], grid.camera.optics.alpha_from_z(z))
+    k = grid.camera.optics.l_i / grid.camera.microlens_array.focal_length_mm
+    np.testing.assert_allclose(fs.table["shift_px"], (1 / fs.table["alpha"] - 1) * (k + 1))
     assert fs.table["alpha"][1] == pytest.approx(1.0)
     np.testing.assert_allclose(fs.images[2], refocus(v, fs.table["alpha"][2]))
     fa = focal_stack(v, [0.99, 1.0])
     np.testing.assert_allclose(fa.table["z_mm"], grid.camera.optics.z_from_alpha([0.99, 1.0]))
+
+
+# ------------------------------------------------------- refocusing in pixel units
+
+
+def without_optics(v):
+    """The same views with no camera anywhere (as from an MLA file made without one)."""
+    return replace(v, camera=None, grid=replace(v.grid, camera=None))
+
+
+def true_k(cam):
+    """``k = l_i / f_mu`` of the rig."""
+    return cam.optics.l_i / cam.microlens_array.focal_length_mm
+
+
+def test_pixel_sampler_is_the_mm_thin_lens_with_nominal_offsets(cam):
+    """Sign and formula: x = x_c + (x' - x_c) / alpha + S d with S = (1/alpha - 1)(k + 1)
+    gives, per view, the same affine map in view pixels as the mm thin lens (Hall (2019)
+    Eq. 2) when the mm path uses the nominal offsets (a camera without f-number); S > 0
+    is alpha < 1."""
+    g = lattice_grid(cam, origin_shift_px=(0.3, 0.1))
+    v = decode_views(np.ones(g.image_shape, np.float32), g, samples1d=7)
+    nominal = replace(v, camera=replace(cam, main_lens=replace(cam.main_lens, f_number=None)))
+    from plenoptrack.lightfield.refocus import _affine_view_px
+
+    k = true_k(cam)
+    for a in (0.97, 1.0, 1.013):
+        mm = _affine_view_px(nominal, ThinLensSampler(a))
+        px = _affine_view_px(nominal, PixelShiftSampler.from_alpha(a, k))
+        assert mm[0] == pytest.approx(px[0], abs=1e-14)
+        np.testing.assert_allclose(px[1], mm[1], atol=1e-9)
+        np.testing.assert_allclose(px[2], mm[2], atol=1e-9)
+    assert shift_from_alpha(0.99, k) > 0 > shift_from_alpha(1.01, k)
+    np.testing.assert_allclose(alpha_from_shift(shift_from_alpha([0.9, 1.0, 1.2], k), k),
+                               [0.9, 1.0, 1.2])
+    assert shift_k(v) == pytest.approx(k) and shift_k(without_optics(v)) == g.pitch_px
+
+
+def test_mm_and_pixel_paths_agree_up_to_effective_offsets(cam):
+    """A point at z = -10 mm refocused at alpha(z): the mm path (effective offsets) and
+    the pixel path with the true k (nominal offsets) give the same image on the views
+    whose sampling footprint is fully lit (effective = nominal, r <= 2.8 px of an aperture
+    image of radius 4.67 px), and differ by a few per cent of the peak when the outer,
+    vignetted views (effective offsets 0.1-0.3 px smaller) are included."""
+    g = lattice_grid(cam, origin_shift_px=(0.3, 0.1))
+    v = perspective_views(decode(point_lightfield_raw(g, (0.12, -0.08, -10.0), 0.11), g))
+    a0 = float(cam.optics.alpha_from_z(-10.0))
+    pix = PixelShiftSampler.from_alpha(a0, true_k(cam))
+    r = np.hypot(*v.offsets_px.T)
+    inner = r <= 2.9
+    rad = 0.5 * cam.aperture_diameter_mm * cam.microlens_array.focal_length_mm / \
+        cam.optics.l_i / cam.sensor.pixel_pitch_mm
+    np.testing.assert_allclose(effective_offsets(v.offsets_px[inner], rad),
+                               v.offsets_px[inner], atol=1e-4)
+    e_mm = refocus(v, a0, aperture=inner)
+    e_px = refocus(v, sampler=pix, aperture=inner)
+    ok = np.isfinite(e_mm)
+    assert ok.mean() > 0.8
+    np.testing.assert_array_equal(ok, np.isfinite(e_px))
+    np.testing.assert_allclose(e_px[ok], e_mm[ok], atol=1e-5)
+    e_mm, e_px = refocus(v, a0), refocus(v, sampler=pix)
+    ok = np.isfinite(e_mm) & np.isfinite(e_px)
+    diff = np.abs(e_mm - e_px)[ok].max() / np.nanmax(e_mm)
+    assert 1e-3 < diff < 0.03
+    # the same views without optics: alpha is the pixel path with k := P
+    nocam = without_optics(v)
+    np.testing.assert_array_equal(
+        refocus(nocam, 0.995), refocus(nocam, sampler=PixelShiftSampler.from_alpha(
+            0.995, g.pitch_px)))
+    pl = refocus_plane(nocam, 0.995)
+    assert pl.shift_px == pytest.approx((1 / 0.995 - 1) * (g.pitch_px + 1))
+    assert pl.alpha == 0.995 and np.isnan(pl.z_mm)
+    with pytest.raises(PlenoptrackError, match="needs the optics"):
+        refocus(nocam, z_mm=-10.0)
+
+
+def test_point_sharpest_at_the_predicted_shift_without_optics(cam):
+    """A point at depth z (light field exactly thin lens, nominal view offsets), refocused
+    without any optics by shift: the peak is highest at S(alpha(z)) = (1/alpha - 1)(k + 1)
+    with the rig's true k = l_i / f_mu, and the parabola through the peak's neighbours
+    puts the best shift within 2 % of it."""
+    g = lattice_grid(cam, origin_shift_px=(0.3, 0.1))
+    k = true_k(cam)
+    for z in (-10.0, 6.0):
+        v = without_optics(perspective_views(decode(
+            point_lightfield_raw(g, (0.12, -0.08, z), 0.11), g)))
+        s0 = float(shift_from_alpha(cam.optics.alpha_from_z(z), k))
+        shifts = s0 + np.linspace(-6, 6, 25)
+        fs = focal_stack(v, shifts_px=shifts)
+        assert list(fs.table.columns) == ["index", "shift_px", "alpha"]  # no optics: no z
+        np.testing.assert_allclose(fs.table["alpha"], alpha_from_shift(shifts, g.pitch_px))
+        peak = np.nanmax(fs.images, axis=(1, 2))
+        i = int(np.argmax(peak))
+        assert i == 12  # s0
+        c = np.polyfit(shifts[i - 2:i + 3], peak[i - 2:i + 3], 2)
+        assert -c[1] / (2 * c[0]) == pytest.approx(s0, rel=0.02)
+        assert peak[i] > 1.3 * max(peak[0], peak[-1])
+
+
+def test_sim_point_best_shift_is_the_thin_lens_shift_of_the_lit_aperture(cam, sim):
+    """Rendered point source at z = +-10 mm, refocused by shift without optics: the best
+    shift (parabola vertex of the peak of a 4x supersampled refocus) is the thin-lens
+    S(alpha(z)) scaled by the least-squares ratio of effective to nominal view offsets
+    (0.91 here: the outer views see only the lit part of their footprint), within 5 %."""
+    sim_mod, g, white = sim
+    k = true_k(cam)
+    rad = 0.5 * cam.aperture_diameter_mm * cam.microlens_array.focal_length_mm / \
+        cam.optics.l_i / cam.sensor.pixel_pitch_mm
+    for z in (-10.0, 10.0):
+        raw = sim_mod.render(cam, sim_mod.PointSource(0.12, -0.08, z), noise=False,
+                             rays_per_pixel=16).image
+        v = without_optics(perspective_views(decode(raw, g, white=white)))
+        d = v.offsets_px
+        ratio = float((effective_offsets(d, rad) * d).sum() / (d * d).sum())
+        assert 0.85 < ratio < 0.95
+        s_pred = ratio * float(shift_from_alpha(cam.optics.alpha_from_z(z), k))
+        shifts = s_pred * np.linspace(0.7, 1.3, 13)
+        peak = np.nanmax(focal_stack(v, shifts_px=shifts, supersample=4).images, axis=(1, 2))
+        i = int(np.argmax(peak))
+        assert 2 <= i <= 10
+        c = np.polyfit(shifts[i - 2:i + 3], peak[i - 2:i + 3], 2)
+        assert -c[1] / (2 * c[0]) == pytest.approx(s_pred, rel=0.05)
+
+
+# -------------------------------------------------------------------- supersampling
+
+
+def test_supersample_grid_exact_on_a_linear_light_field(grid):
+    """Output pixel (r, c) of a K-times supersampled refocus sits at view pixel
+    (r/K, c/K): a light field linear in the sensor position is reproduced there exactly
+    (the views' bilinear reads are exact and the symmetric view offsets average out), by
+    the pixel path and the mm general path alike."""
+    h, w = grid.image_shape
+    yy, xx = np.mgrid[0:h, 0:w]
+    lf = decode((2.0 * xx + 3.0 * yy).astype(np.float32), grid, samples1d=5)
+    v = perspective_views(lf)
+
+    class Plain:  # no affine(): the general path
+        def __call__(self, sp, tp, u, vv):
+            return sp, tp
+
+    for kk, smp in ((3, PixelShiftSampler(0.37)), (3, PixelShiftSampler(0.0)), (2, Plain())):
+        full = refocus(v, sampler=smp, supersample=kk, min_weight=0.999)  # every view
+        assert full.shape == ((v.shape[0] - 1) * kk + 1, (v.shape[1] - 1) * kk + 1)
+        geo = v.geometry(kk)
+        assert geo["step_px"] == pytest.approx(v.step_px / kk)
+        assert geo["step_mm"] == pytest.approx(v.step_mm / kk)
+        x = geo["x0_px"] + np.arange(full.shape[1]) * geo["step_px"]
+        y = geo["y0_px"] + np.arange(full.shape[0]) * geo["step_px"]
+        ok = np.isfinite(full)
+        assert ok.mean() > 0.7
+        expect = 2.0 * x[None, :] + 3.0 * y[:, None]
+        np.testing.assert_allclose(full[ok], np.broadcast_to(expect, ok.shape)[ok], atol=2e-3)
+    with pytest.raises(PlenoptrackError, match="supersample"):
+        refocus(v, shift_px=0.0, supersample=0)
+
+
+@pytest.mark.parametrize("kw", [dict(shift_px=0.0), dict(shift_px=0.8), dict(alpha=1.012),
+                                dict(z_mm=-5.0)])
+def test_supersample_4_coincides_with_1_on_the_coarse_pixels(grid, kw):
+    """K = 4 sampled at pixels (4r, 4c) is bit-for-bit the K = 1 image, NaN included."""
+    raw = np.random.default_rng(5).random(grid.image_shape).astype(np.float32)
+    v = decode_views(raw, grid, samples1d=7)
+    one = refocus(v, **kw)
+    four = refocus(v, supersample=4, **kw)
+    np.testing.assert_array_equal(four[::4, ::4], one)
+    fs = focal_stack(v, **{"shift_px": dict(shifts_px=[kw.get("shift_px")]),
+                           "alpha": dict(alphas=[kw.get("alpha")]),
+                           "z_mm": dict(z_mm=[kw.get("z_mm")])}[next(iter(kw))],
+                     supersample=4)
+    assert fs.supersample == 4
+    np.testing.assert_array_equal(fs.images[0], four)
+
+
+def test_general_path_supersampled_matches_fast_path(grid):
+    """A sampler without ``affine`` that encodes the thin lens gives the fast path's
+    image at K = 3 too; its equivalent shift is the thin-lens shift."""
+    raw = np.random.default_rng(6).random(grid.image_shape).astype(np.float32)
+    v = decode_views(raw, grid, samples1d=5)  # footprints fully lit: nominal offsets
+
+    class Plain:
+        def __call__(self, sp, tp, u, vv):
+            a = 1.008
+            return u + (sp - u) / a, vv + (tp - vv) / a
+
+    fast = refocus(v, 1.008, supersample=3)
+    slow = refocus(v, sampler=Plain(), supersample=3)
+    ok = np.isfinite(fast)
+    np.testing.assert_array_equal(ok, np.isfinite(slow))
+    np.testing.assert_allclose(slow[ok], fast[ok], rtol=1e-5, atol=1e-6)
+    pl = refocus_plane(v, sampler=Plain())
+    assert pl.shift_px == pytest.approx(shift_from_alpha(1.008, true_k(grid.camera)), rel=1e-6)
+    assert np.isnan(pl.alpha)
 
 
 # --------------------------------------------------------------------------- the CLI
@@ -457,7 +659,8 @@ def test_cli_refocus_and_focal_stack(cli_files):
     assert r.returncode == 0, r.stderr
     st = tifffile.imread(d / "stack.tif")
     tab = pd.read_csv(d / "stack.csv")
-    assert st.shape == (5, *v.shape) and list(tab.columns) == ["index", "alpha", "z_mm"]
+    assert st.shape == (5, *v.shape)
+    assert list(tab.columns) == ["index", "shift_px", "alpha", "z_mm"]
     np.testing.assert_allclose(tab["z_mm"], [-8, -4, 0, 4, 8], atol=1e-9)
     np.testing.assert_allclose(st[4], img, rtol=1e-6)
     # the point (z = +8 mm) is sharpest in the z = +8 plane
@@ -490,7 +693,8 @@ def test_cli_wrong_size_raw_exit_2_no_output(cli_files, verb, fragment):
 @pytest.mark.parametrize("args, fragment", [
     (["views", "{d}/raw.tif", "-m", "{d}/old.json", "-o", "{d}/x"], "version 0 is not supported"),
     (["views", "{d}/broken.tif", "-m", "{d}/mla.json", "-o", "{d}/x"], "broken.tif: cannot read"),
-    (["views", "{d}/raw.tif", "-m", "{d}/mla_nocam.json", "-o", "{d}/x"], "no camera"),
+    (["refocus", "{d}/raw.tif", "-m", "{d}/mla_nocam.json", "--z-mm", "8", "-o", "{d}/x.tif"],
+     "no camera"),
     (["views", "{d}/raw.tif", "-m", "{d}/mla.json", "-o", "{d}/x", "--white", "{d}/small.tif"],
      "small.tif: image is 100x100"),
     (["refocus", "{d}/raw.tif", "-m", "{d}/mla.json", "-o", "{d}/x.tif"], "exactly one"),

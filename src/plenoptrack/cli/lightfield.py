@@ -4,53 +4,84 @@ Coordinates (``docs/conventions.md``): ``(u, v)`` on the main-lens aperture plan
 ``(s, t)`` on the microlens plane, mm, axes parallel to the sensor columns / rows. A view
 at sensor-pixel offset ``(u_px, v_px)`` = ``(du, dv)`` from the micro-image centres has
 ``(u, v) = -(du, dv) * p_p * l_i / f_mu``.
+
+Optics are given once (``../shared/DESIGN.md``): ``--camera``, else the calibration file's
+(``-c``), else the MLA file's (:func:`plenoptrack.cli.common.load_inputs`). Views,
+refocusing by ``--alpha`` or ``--shift-px`` and focal stacks over alpha or shift need none:
+their files then carry pixel geometry only (``docs/conventions.md``, "Refocusing in pixel
+units"); ``--z-mm`` and ``--z-min/--z-max`` need the optics.
+
+Start-up: only light modules are imported here (the CLI's ``--help`` loads every verb);
+numpy, pandas, tifffile and :mod:`plenoptrack.lightfield` (numba) are imported inside the
+commands.
 """
 
 from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import shutil
 import tempfile
 import uuid
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated, Any
 
-import numpy as np
-import pandas as pd
 import typer
 
-from plenoptrack.cli.common import check_output, load_grid_camera, progress
+from plenoptrack.cli.common import Inputs, check_output, load_inputs, progress
 from plenoptrack.errors import PlenoptrackError
-from plenoptrack.io import atomic_path, read_image, write_tiff
-from plenoptrack.lightfield import (
-    LightField,
-    Views,
-    decode,
-    focal_stack,
-    perspective_views,
-    refocus,
-)
-from plenoptrack.lightfield.decode import DEFAULT_SAMPLES1D
+
+if TYPE_CHECKING:
+    from plenoptrack.calibration.fit import CalibrationFile
+    from plenoptrack.lightfield import LightField, RefocusPlane
+
+# = plenoptrack.lightfield.decode.DEFAULT_SAMPLES1D (a test checks it); not imported from
+# there: that module loads numba, too slow for the start-up of every verb.
+DEFAULT_SAMPLES1D = 11
 
 MlaOpt = Annotated[Path, typer.Option("--mla", "-m", help="Microlens grid (MLA JSON file).")]
-Samples1dOpt = Annotated[int, typer.Option(
-    help="Aperture diameter in pixels: views with du^2+dv^2 < (N/2)^2 (11 -> 97 views).")]
+Samples1dOpt = Annotated[int | None, typer.Option(
+    help="Aperture diameter in pixels: views with du^2+dv^2 < (N/2)^2 (default 11 -> 97 "
+    "views; with -c the calibration's).", show_default=False)]
 WhiteOpt = Annotated[Path | None, typer.Option(
     "--white", help="White image for normalisation (devignetting); dim samples -> NaN.")]
-DarkOpt = Annotated[Path | None, typer.Option("--dark", help="Dark frame subtracted from RAW.")]
+DarkOpt = Annotated[Path | None, typer.Option(
+    "--dark", help="Dark frame subtracted from RAW (and from the white image).")]
 CameraOpt = Annotated[Path | None, typer.Option(
-    "--camera", help="Camera TOML (optics for mm coordinates; overrides the MLA file's).")]
+    "--camera", help="Camera TOML (optics for mm coordinates; overrides the calibration's "
+    "and the MLA file's).")]
+CalibrationOpt = Annotated[Path | None, typer.Option(
+    "--calibration", "-c", help="Calibration JSON: a source of optics (after --camera, "
+    "before the MLA file's); with --z-mm / --z-min, refocus through it (Z in the target "
+    "frame).")]
+SupersampleOpt = Annotated[int, typer.Option(
+    "--supersample", min=1, help="Output grid K times finer than the views': pixel (r, c) "
+    "at view pixel (r/K, c/K).")]
 
 
-def _load(raw: Path, mla: Path, camera: Path | None, white: Path | None, dark: Path | None,
-          samples1d: int) -> LightField:
-    """Validate every input (cheap checks first), then decode."""
-    grid, use = load_grid_camera(mla, camera)
+def _samples1d(inp: Inputs, samples1d: int | None) -> int:
+    """``--samples1d``, else the calibration's, else the default."""
+    if samples1d is not None:
+        return int(samples1d)
+    return inp.calibration.samples1d if inp.calibration is not None else DEFAULT_SAMPLES1D
+
+
+def _load(raw: Path, inp: Inputs, white: Path | None, dark: Path | None,
+          samples1d: int | None) -> LightField:
+    """Validate every input (cheap checks first), then decode with the chosen optics.
+
+    ``samples1d`` None: the calibration's when there is one, else the default (11).
+    """
+    from plenoptrack.io import read_image
+    from plenoptrack.lightfield import decode
+
+    samples1d = _samples1d(inp, samples1d)
     if samples1d < 1:
         raise PlenoptrackError(f"--samples1d must be a positive integer, got {samples1d}")
+    grid = inp.grid
     raw_img = read_image(raw)
     grid.check_image(raw_img, raw)
     white_img = dark_img = None
@@ -61,7 +92,7 @@ def _load(raw: Path, mla: Path, camera: Path | None, white: Path | None, dark: P
         dark_img = read_image(dark)
         grid.check_image(dark_img, dark)
     return decode(raw_img, grid, samples1d=samples1d, white=white_img, dark=dark_img,
-                  camera=use, raw_path=raw, white_path=white, dark_path=dark)
+                  camera=inp.camera, raw_path=raw, white_path=white, dark_path=dark)
 
 
 @contextlib.contextmanager
@@ -96,66 +127,101 @@ def atomic_dir(path: Path) -> Iterator[Path]:
             shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _geometry(v: Views) -> dict:
-    s0, t0 = v.st0_mm
-    return {"n_rows": v.shape[0], "n_cols": v.shape[1], "s0_mm": float(s0),
-            "t0_mm": float(t0), "step_mm": float(v.step_mm), "x0_px": v.x0_px,
-            "y0_px": v.y0_px, "step_px": v.step_px,
-            "mapping": "s = s0 + col * step, t = t0 + row * step (mm, microlens plane)"}
+def _finite(x: float) -> float | None:
+    """A number for JSON: None for NaN / inf (JSON has no NaN)."""
+    return float(x) if math.isfinite(x) else None
+
+
+def _plane_desc(plane: RefocusPlane) -> dict[str, Any]:
+    """``shift_px`` always; ``alpha`` and ``z_mm`` where known."""
+    out: dict[str, Any] = {"shift_px": float(plane.shift_px)}
+    for key in ("alpha", "z_mm"):
+        val = float(getattr(plane, key))
+        if math.isfinite(val):
+            out[key] = val
+    return out
+
+
+def _check_calibrated_depths(cal: CalibrationFile, zs, calibration: Path, what: str) -> None:
+    """Refuse depths well outside the calibrated range (10 % margin): the polynomial
+    extrapolates badly there."""
+    lo, hi = (float(q) for q in cal.model.volume[2])
+    margin = 0.1 * (hi - lo)
+    bad = [float(z) for z in zs if not lo - margin <= z <= hi + margin]
+    if bad:
+        raise PlenoptrackError(f"{what} {bad[0]:g} is outside the calibrated depth range "
+                               f"{lo:g} .. {hi:g} mm", calibration)
 
 
 def views_cmd(
     raw: Annotated[Path, typer.Argument(help="Raw plenoptic frame.")],
     mla: MlaOpt,
     out: Annotated[Path, typer.Option("--out", "-o", help="Output folder (replaced).")],
-    samples1d: Samples1dOpt = DEFAULT_SAMPLES1D,
+    samples1d: Samples1dOpt = None,
     white: WhiteOpt = None,
     dark: DarkOpt = None,
     camera: CameraOpt = None,
+    calibration: CalibrationOpt = None,
     hex_native: Annotated[bool, typer.Option(
         "--hex", help="Write the native lattice samples (no interpolation; image axes = "
         "lattice indices i, j) plus lenses.csv instead of square resampled views.")] = False,
 ) -> None:
-    """Perspective views as float32 TIFFs plus DIR/index.csv (file,u,v,u_px,v_px).
+    """Perspective views as float32 TIFFs plus DIR/index.csv (file,[u,v,]u_px,v_px).
 
-    u, v: aperture-plane position of the view, mm; u_px, v_px: its sensor-pixel offset
-    (du, dv) from the micro-image centres (u = -u_px * p_p l_i / f_mu). DIR/views.json
-    gives the (s, t) mm of the view pixels. NaN marks pixels outside the microlens array
-    or (with --white) vignetted samples.
+    u_px, v_px: the view's sensor-pixel offset (du, dv) from the micro-image centres;
+    u, v (only when the optics are known): its aperture-plane position, mm (u = -u_px *
+    p_p l_i / f_mu). DIR/views.json gives the pixel geometry of the view pixels
+    (x0_px, y0_px, step_px) and, with optics, their (s, t) mm. NaN marks pixels outside
+    the microlens array or (with --white) vignetted samples. Needs no optics.
     """
-    lf = _load(raw, mla, camera, white, dark, samples1d)
-    uv = lf.uv_mm
+    inp = load_inputs(mla, camera=camera, calibration=calibration, need_optics=False)
+    lf = _load(raw, inp, white, dark, samples1d)
+    import pandas as pd
     import tifffile
 
+    from plenoptrack.lightfield import perspective_views
+
+    known = lf.camera is not None and lf.camera.has_optics
+    uv = lf.uv_mm if known else None
     if hex_native:
         images, ij_min = lf.lattice_images()
-        st = lf.st_mm
         c = lf.grid.centres_px
-        meta = {"kind": "lattice", "layout": lf.grid.layout, "i_min": int(ij_min[0]),
-                "j_min": int(ij_min[1]),
-                "mapping": "pixel [row, col] = lens (i, j) = (col + i_min, row + j_min); "
-                           "(s, t) of each lens in lenses.csv"}
+        meta: dict[str, Any] = {
+            "kind": "lattice", "layout": lf.grid.layout, "i_min": int(ij_min[0]),
+            "j_min": int(ij_min[1]),
+            "mapping": "pixel [row, col] = lens (i, j) = (col + i_min, row + j_min); "
+                       "centre (x_px, y_px) and, with optics, (s, t) mm of each lens in "
+                       "lenses.csv"}
     else:
         v = perspective_views(lf)
         images = v.images
-        meta = {"kind": "square", "layout": lf.grid.layout, **_geometry(v)}
-    meta.update(raw=str(raw), mla=str(mla), normalised=lf.normalised, samples1d=samples1d)
+        meta = {"kind": "square", "layout": lf.grid.layout, **v.geometry()}
+    meta.update(raw=str(raw), mla=str(mla), normalised=lf.normalised,
+                samples1d=_samples1d(inp, samples1d),
+                optics=inp.camera_source if known else None)
     with atomic_dir(out) as tmp, progress("writing views", lf.n_views) as advance:
         rows = []
         for m in range(lf.n_views):
-            du, dv = lf.offsets_px[m]
+            du, dv = (float(q) for q in lf.offsets_px[m])
             name = f"view_{m:03d}_du{int(round(du)):+03d}_dv{int(round(dv)):+03d}.tif"
-            tifffile.imwrite(tmp / name, images[m], description=json.dumps(
-                {"u_mm": float(uv[m, 0]), "v_mm": float(uv[m, 1]), "u_px": float(du),
-                 "v_px": float(dv)}), metadata=None)
-            rows.append((name, uv[m, 0], uv[m, 1], du, dv))
+            desc: dict[str, float] = {"u_px": du, "v_px": dv}
+            row: list[Any] = [name, du, dv]
+            if uv is not None:  # mm columns after the name, where they always were
+                desc.update(u_mm=float(uv[m, 0]), v_mm=float(uv[m, 1]))
+                row[1:1] = [float(uv[m, 0]), float(uv[m, 1])]
+            tifffile.imwrite(tmp / name, images[m], description=json.dumps(desc),
+                             metadata=None)
+            rows.append(row)
             advance()
-        pd.DataFrame(rows, columns=["file", "u", "v", "u_px", "v_px"]).to_csv(
-            tmp / "index.csv", index=False)
+        cols = ["file", "u", "v", "u_px", "v_px"] if known else ["file", "u_px", "v_px"]
+        pd.DataFrame(rows, columns=cols).to_csv(tmp / "index.csv", index=False)
         if hex_native:
-            pd.DataFrame({"i": lf.grid.indices[:, 0], "j": lf.grid.indices[:, 1],
-                          "s_mm": st[:, 0], "t_mm": st[:, 1], "x_px": c[:, 0],
-                          "y_px": c[:, 1]}).to_csv(tmp / "lenses.csv", index=False)
+            lenses = {"i": lf.grid.indices[:, 0], "j": lf.grid.indices[:, 1]}
+            if known:
+                st = lf.st_mm
+                lenses.update(s_mm=st[:, 0], t_mm=st[:, 1])
+            lenses.update(x_px=c[:, 0], y_px=c[:, 1])
+            pd.DataFrame(lenses).to_csv(tmp / "lenses.csv", index=False)
         (tmp / "views.json").write_text(json.dumps(meta, indent=2) + "\n")
     typer.echo(f"{lf.n_views} views ({images.shape[2]}x{images.shape[1]} px) -> {out}")
 
@@ -165,69 +231,90 @@ def refocus_cmd(
     mla: MlaOpt,
     out: Annotated[Path, typer.Option("--out", "-o", help="Output TIFF (float32).")],
     alpha: Annotated[float | None, typer.Option(
-        help="Refocus parameter alpha = l_i'/l_i (1 = nominal focal plane).")] = None,
+        help="Refocus parameter alpha = l_i'/l_i (1 = nominal focal plane); without optics "
+        "in pixel units (docs/conventions.md).")] = None,
     z_mm: Annotated[float | None, typer.Option(
         "--z-mm", help="Depth, mm (+ away): from the nominal focal plane (thin lens), or "
-        "in the target frame with -c.")] = None,
-    calibration: Annotated[Path | None, typer.Option(
-        "--calibration", "-c", help="Calibration JSON: refocus at --z-mm through it.")] = None,
-    samples1d: Samples1dOpt = DEFAULT_SAMPLES1D,
+        "in the target frame with -c. Needs the optics.")] = None,
+    shift_px: Annotated[float | None, typer.Option(
+        "--shift-px", help="Pixel-unit refocus: view (du, dv) read S*(du, dv) sensor px "
+        "away (0 = nominal focal plane, > 0 is alpha < 1). Needs no optics.")] = None,
+    calibration: CalibrationOpt = None,
+    supersample: SupersampleOpt = 1,
+    samples1d: Samples1dOpt = None,
     white: WhiteOpt = None,
     dark: DarkOpt = None,
     camera: CameraOpt = None,
 ) -> None:
-    """One refocused image (seed Eq. 3, shift-and-add over the views) as float32 TIFF.
+    """One refocused image (Hall (2019) Eq. 3, shift-and-add over the views) as float32 TIFF.
 
-    Pixel (row, col) is at (s', t') = (s0 + col*step, t0 + row*step) mm on the refocus
-    plane (given in the TIFF description). With -c the plane is Z = --z-mm in the target
-    frame and pixel (s', t') shows the object point the centre view sees there; the
+    Pixel (row, col) is at micro-image-centre sensor position (x0_px + col*step_px,
+    y0_px + row*step_px) and, with optics, at (s', t') = (s0 + col*step, t0 + row*step)
+    mm on the refocus plane (given in the TIFF description with the shift_px used and,
+    where known, alpha and z_mm). With -c and --z-mm the plane is Z in the target frame
+    and pixel (s', t') shows the object point the centre view sees there; the
     calibration's ray mapping corrects distortion and misalignment.
     """
-    if calibration is not None:
-        if z_mm is None or alpha is not None:
-            raise PlenoptrackError("with --calibration give --z-mm (target frame), not "
-                                   "--alpha")
-        return _refocus_calibrated(raw, mla, out, z_mm, calibration, white, dark, camera)
-    if (alpha is None) == (z_mm is None):
-        raise PlenoptrackError("give exactly one of --alpha or --z-mm")
-    if alpha is not None and not (np.isfinite(alpha) and alpha > 0):
+    given = [v for v in (alpha, z_mm, shift_px) if v is not None]
+    if len(given) != 1:
+        raise PlenoptrackError("give exactly one of --alpha, --z-mm or --shift-px")
+    if alpha is not None and not (math.isfinite(alpha) and alpha > 0):
         raise PlenoptrackError(f"--alpha must be positive, got {alpha}")
+    for name, val in (("--z-mm", z_mm), ("--shift-px", shift_px)):
+        if val is not None and not math.isfinite(val):
+            raise PlenoptrackError(f"{name} must be finite, got {val}")
     check_output(out)
-    lf = _load(raw, mla, camera, white, dark, samples1d)
+    inp = load_inputs(mla, camera=camera, calibration=calibration,
+                      need_optics=z_mm is not None)
+    cal = inp.calibration
+    smp = None
+    if cal is not None and z_mm is not None:
+        from plenoptrack.calibration.sampler import CalibratedSampler
+
+        _check_calibrated_depths(cal, [z_mm], calibration, "--z-mm")
+        smp = CalibratedSampler(cal.model, float(z_mm))
+    elif z_mm is not None:
+        _check_real_images(inp, [z_mm])
+    lf = _load(raw, inp, white, dark, samples1d)
+    from plenoptrack.io import write_tiff
+    from plenoptrack.lightfield import perspective_views, refocus, refocus_plane
+
     v = perspective_views(lf)
-    if z_mm is not None:
-        a = float(lf.camera.optics.alpha_from_z(z_mm))
-        if not (np.isfinite(a) and a > 0):
-            raise PlenoptrackError(f"--z-mm {z_mm} has no real image through the main lens")
+    if smp is not None:
+        plane = refocus_plane(v, sampler=smp)
     else:
-        a = float(alpha)
-    img = refocus(v, a)
-    z = float(lf.camera.optics.z_from_alpha(a))
-    desc = {"alpha": a, "z_mm": z, **_geometry(v)}
+        plane = refocus_plane(v, alpha, z_mm=z_mm, shift_px=shift_px)
+    img = refocus(v, sampler=plane.sampler, supersample=supersample)
+    desc = {**_plane_desc(plane), **v.geometry(supersample)}
+    if smp is not None:
+        desc.update(z_frame="target (calibration)", calibration=str(calibration),
+                    method=cal.method)
+    elif "z_mm" in desc:
+        desc["z_frame"] = "from the nominal focal plane (thin lens)"
     write_tiff(out, img, description=json.dumps(desc), metadata=None)
-    typer.echo(f"refocused at alpha = {a:.6f} (z = {z:.3f} mm) -> {out}")
+    what = f"shift_px = {plane.shift_px:.5g}"
+    if smp is not None:
+        typer.echo(f"refocused at Z = {z_mm:g} mm ({cal.method} calibration; {what}) "
+                   f"-> {out}")
+        return
+    if math.isfinite(plane.alpha):
+        what += f", alpha = {plane.alpha:.6f}"
+    if math.isfinite(plane.z_mm):
+        what += f", z = {plane.z_mm:.3f} mm"
+    elif not v.has_optics:
+        what += " (no optics: pixel units)"
+    typer.echo(f"refocused at {what} -> {out}")
 
 
-def _refocus_calibrated(raw, mla, out, z_mm, calibration, white, dark, camera) -> None:
-    from plenoptrack.calibration.fit import CalibrationFile
-    from plenoptrack.calibration.sampler import CalibratedSampler
+def _check_real_images(inp: Inputs, zs) -> None:
+    """Thin-lens depths must have a real image (checked before decoding)."""
+    import numpy as np
 
-    if not np.isfinite(z_mm):
-        raise PlenoptrackError("--z-mm must be finite")
-    check_output(out)
-    grid, _ = load_grid_camera(mla, camera)
-    cal = CalibrationFile.load(calibration, grid)
-    lo, hi = cal.model.volume[2]
-    if not lo - 0.1 * (hi - lo) <= z_mm <= hi + 0.1 * (hi - lo):
-        raise PlenoptrackError(f"--z-mm {z_mm} is outside the calibrated depth range "
-                               f"{lo:g} .. {hi:g} mm", calibration)
-    lf = _load(raw, mla, camera, white, dark, cal.samples1d)
-    v = perspective_views(lf)
-    img = refocus(v, sampler=CalibratedSampler(cal.model, float(z_mm)))
-    desc = {"z_mm": float(z_mm), "calibration": str(calibration), "method": cal.method,
-            **_geometry(v)}
-    write_tiff(out, img, description=json.dumps(desc), metadata=None)
-    typer.echo(f"refocused at Z = {z_mm:g} mm ({cal.method} calibration) -> {out}")
+    a = np.asarray(inp.camera.optics.alpha_from_z(np.asarray(zs, dtype=float)), dtype=float)
+    if not (np.isfinite(a).all() and (a > 0).all()):
+        raise PlenoptrackError("the depth range includes planes with no real image through "
+                               "the main lens" if len(a) > 1 else f"--z-mm {zs[0]:g} has no "
+                               "real image through the main lens")
 
 
 def focal_stack_cmd(
@@ -238,50 +325,82 @@ def focal_stack_cmd(
     n: Annotated[int, typer.Option("--n", help="Number of planes.")] = 11,
     alpha_min: Annotated[float | None, typer.Option(help="First alpha.")] = None,
     alpha_max: Annotated[float | None, typer.Option(help="Last alpha.")] = None,
-    z_min: Annotated[float | None, typer.Option("--z-min", help="First depth, mm.")] = None,
+    z_min: Annotated[float | None, typer.Option(
+        "--z-min", help="First depth, mm (target frame with -c). Needs the optics.")] = None,
     z_max: Annotated[float | None, typer.Option("--z-max", help="Last depth, mm.")] = None,
-    samples1d: Samples1dOpt = DEFAULT_SAMPLES1D,
+    shift_min: Annotated[float | None, typer.Option(
+        "--shift-min", help="First pixel-unit shift (see refocus --shift-px).")] = None,
+    shift_max: Annotated[float | None, typer.Option(
+        "--shift-max", help="Last pixel-unit shift.")] = None,
+    calibration: CalibrationOpt = None,
+    supersample: SupersampleOpt = 1,
+    samples1d: Samples1dOpt = None,
     white: WhiteOpt = None,
     dark: DarkOpt = None,
     camera: CameraOpt = None,
 ) -> None:
-    """Refocused planes evenly spaced in alpha or in z, as a multi-page float32 TIFF plus
-    STACK.csv (index,alpha,z_mm)."""
-    by_alpha = alpha_min is not None or alpha_max is not None
-    by_z = z_min is not None or z_max is not None
-    if by_alpha == by_z or (by_alpha and None in (alpha_min, alpha_max)) or \
-            (by_z and None in (z_min, z_max)):
-        raise PlenoptrackError("give either --alpha-min and --alpha-max, or --z-min and "
-                               "--z-max")
+    """Refocused planes evenly spaced in alpha, z or shift, as a multi-page float32 TIFF
+    plus STACK.csv (index,shift_px,alpha[,z_mm]; z_mm when the optics are known).
+
+    With -c and --z-min/--z-max each plane is refocused through the calibration (Z in the
+    target frame); otherwise z planes are thin lens. Alpha and shift planes need no
+    optics (alpha is then in pixel units, not the physical alpha).
+    """
+    ranges = {"alpha": (alpha_min, alpha_max), "z": (z_min, z_max),
+              "shift": (shift_min, shift_max)}
+    used = [key for key, pair in ranges.items() if pair != (None, None)]
+    if len(used) != 1 or None in ranges[used[0]]:
+        raise PlenoptrackError("give one range: --alpha-min and --alpha-max, --z-min and "
+                               "--z-max, or --shift-min and --shift-max")
+    by = used[0]
+    lo, hi = ranges[by]
     if n < 1:
         raise PlenoptrackError(f"--n must be at least 1, got {n}")
-    if by_alpha and not (alpha_min > 0 and alpha_max > 0):
+    if not (math.isfinite(lo) and math.isfinite(hi)):
+        raise PlenoptrackError(f"the --{by}-min / --{by}-max values must be finite")
+    if by == "alpha" and not (lo > 0 and hi > 0):
         raise PlenoptrackError("alpha values must be positive")
     check_output(out)
     table_path = out.with_suffix(".csv")
-    lf = _load(raw, mla, camera, white, dark, samples1d)
-    v = perspective_views(lf)
-    optics = lf.camera.optics
-    if by_alpha:
-        alphas = np.linspace(alpha_min, alpha_max, n)
+    inp = load_inputs(mla, camera=camera, calibration=calibration, need_optics=by == "z")
+    import numpy as np
+
+    values = np.linspace(lo, hi, n)
+    cal = inp.calibration if by == "z" else None
+    kw: dict[str, Any]
+    if cal is not None:
+        from plenoptrack.calibration.sampler import CalibratedSampler
+
+        _check_calibrated_depths(cal, (lo, hi), calibration, "depth")
+        kw = {"samplers": [CalibratedSampler(cal.model, float(z)) for z in values]}
+    elif by == "z":
+        _check_real_images(inp, values)
+        kw = {"z_mm": values}
     else:
-        alphas = np.asarray(optics.alpha_from_z(np.linspace(z_min, z_max, n)), dtype=float)
-        if not (np.isfinite(alphas).all() and (alphas > 0).all()):
-            raise PlenoptrackError("the depth range includes planes with no real image")
-    images = np.empty((n, *v.shape), dtype=np.float32)
-    with progress("refocusing", n) as advance:
-        for k, a in enumerate(alphas):
-            images[k] = focal_stack(v, [a]).images[0]
-            advance()
-    table = pd.DataFrame({"index": np.arange(n), "alpha": alphas,
-                          "z_mm": np.asarray(optics.z_from_alpha(alphas), dtype=float)})
-    desc = json.dumps({"planes": table.to_dict(orient="list"), **_geometry(v)})
+        kw = {"alphas" if by == "alpha" else "shifts_px": values}
+    lf = _load(raw, inp, white, dark, samples1d)
     import tifffile
 
+    from plenoptrack.io import atomic_path
+    from plenoptrack.lightfield import focal_stack, perspective_views
+
+    v = perspective_views(lf)
+    with progress("refocusing", n) as advance:
+        fs = focal_stack(v, supersample=supersample, callback=advance, **kw)
+    table = fs.table
+    planes = {c: [_finite(float(x)) if c != "index" else int(x) for x in table[c]]
+              for c in table.columns}
+    desc: dict[str, Any] = {"planes": planes, **v.geometry(supersample)}
+    if cal is not None:
+        desc.update(z_frame="target (calibration)", calibration=str(calibration),
+                    method=cal.method)
+    elif "z_mm" in table:
+        desc["z_frame"] = "from the nominal focal plane (thin lens)"
     with atomic_path(out) as tmp_tif, atomic_path(table_path) as tmp_csv:
-        tifffile.imwrite(tmp_tif, images, description=desc, metadata=None)
+        tifffile.imwrite(tmp_tif, fs.images, description=json.dumps(desc), metadata=None)
         table.to_csv(tmp_csv, index=False)
-    typer.echo(f"{n} planes (alpha {alphas[0]:.5f} .. {alphas[-1]:.5f}) -> {out}, "
+    s = table["shift_px"]
+    typer.echo(f"{n} planes (shift_px {s.iloc[0]:.5g} .. {s.iloc[-1]:.5g}) -> {out}, "
                f"{table_path}")
 
 

@@ -5,8 +5,11 @@
   centres plus each view's pixel offset ``(du_px, dv_px)``.
 * :func:`perspective_views`: native samples -> :class:`Views`, images
   ``(n_views, n_rows, n_cols)`` on a square sensor-aligned ``(s, t)`` grid.
-* :func:`refocus`, :func:`focal_stack`: shift-and-add refocusing (seed Eq. 3) with a
-  pluggable :class:`RaySampler` (thin lens now: :class:`ThinLensSampler`).
+* :func:`refocus`, :func:`focal_stack`: shift-and-add refocusing (Hall (2019) Eq. 3)
+  by ``alpha``, ``z_mm``, a pixel-unit ``shift_px`` (no optics needed,
+  :class:`PixelShiftSampler`) or a pluggable :class:`RaySampler` (thin lens:
+  :class:`ThinLensSampler`; a calibration's), optionally ``supersample`` times finer than
+  the views; :func:`refocus_plane` says what a plane is in every unit.
 
 Coordinates follow ``docs/conventions.md``: ``(u, v)`` on the main-lens aperture plane,
 ``(s, t)`` on the microlens plane, mm, axes parallel to the sensor columns / rows.
@@ -21,11 +24,18 @@ from plenoptrack.lightfield.decode import (
 )
 from plenoptrack.lightfield.refocus import (
     FocalStack,
+    PixelShiftSampler,
     RaySampler,
+    RefocusPlane,
     ThinLensSampler,
+    alpha_from_shift,
     aperture_weights,
     focal_stack,
     refocus,
+    refocus_plane,
+    shift_from_alpha,
+    shift_k,
+    supersampled_shape,
 )
 from plenoptrack.lightfield.views import Resampler, Views, default_step_px, perspective_views
 
@@ -33,10 +43,13 @@ __all__ = [
     "DEFAULT_SAMPLES1D",
     "FocalStack",
     "LightField",
+    "PixelShiftSampler",
     "RaySampler",
+    "RefocusPlane",
     "Resampler",
     "ThinLensSampler",
     "Views",
+    "alpha_from_shift",
     "aperture_weights",
     "decode",
     "decode_views",
@@ -44,7 +57,11 @@ __all__ = [
     "focal_stack",
     "perspective_views",
     "refocus",
+    "refocus_plane",
     "sample_image",
+    "shift_from_alpha",
+    "shift_k",
+    "supersampled_shape",
     "view_offsets",
 ]
 

@@ -22,6 +22,7 @@ rectangular arrays (the native sampling).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numba import njit, prange
@@ -205,7 +206,8 @@ class Views(ViewGeometry):
         Micro-image-centre sensor position (px) of view pixel (0, 0) and the step (px).
     grid : MicrolensGrid
     camera : Camera or None
-        Needed for the millimetre properties.
+        Needed for the millimetre properties (``has_optics``); pixel-unit work
+        (``offsets_px``, ``x0_px``, ``step_px``, refocusing by shift) needs none.
     native : LightField or None
         The exact native samples the views were made from (for centroid work on the
         hexagonal lattice).
@@ -229,9 +231,52 @@ class Views(ViewGeometry):
         """``(n_rows, n_cols)`` of each view."""
         return int(self.images.shape[1]), int(self.images.shape[2])
 
+    @property
+    def optics_camera(self) -> Camera | None:
+        """The camera (the views' own, else the grid's) when it gives millimetre
+        light-field coordinates (:attr:`Camera.has_optics`), else None."""
+        cam = self.camera if self.camera is not None else self.grid.camera
+        return cam if cam is not None and cam.has_optics else None
+
+    @property
+    def has_optics(self) -> bool:
+        """True when ``(u, v)`` and ``(s, t)`` in mm are known (see :attr:`optics_camera`)."""
+        return self.optics_camera is not None
+
+    def geometry(self, supersample: int = 1) -> dict[str, Any]:
+        """Pixel geometry of an image on this grid, refined ``supersample`` times, for
+        file metadata.
+
+        Image pixel ``(row, col)`` sits at view-pixel coordinates ``(row / K, col / K)``
+        (``K = supersample``), i.e. at micro-image-centre sensor position ``(x0_px + col *
+        step_px, y0_px + row * step_px)`` with the fine ``step_px = self.step_px / K``.
+        The millimetre keys (``s0_mm, t0_mm, step_mm``: microlens-plane position of pixel
+        (0, 0) and the fine step) are present only when the optics are known.
+
+        Returns
+        -------
+        dict
+            ``n_rows, n_cols, x0_px, y0_px, step_px, supersample, mapping_px`` and, with
+            optics, ``s0_mm, t0_mm, step_mm, mapping``.
+        """
+        k = int(supersample)
+        n_r, n_c = self.shape
+        out: dict[str, Any] = {
+            "n_rows": (n_r - 1) * k + 1, "n_cols": (n_c - 1) * k + 1,
+            "x0_px": float(self.x0_px), "y0_px": float(self.y0_px),
+            "step_px": float(self.step_px) / k, "supersample": k,
+            "mapping_px": "x_px = x0_px + col * step_px, y_px = y0_px + row * step_px "
+                          "(micro-image-centre sensor px)"}
+        if self.has_optics:
+            s0, t0 = self.st0_mm
+            out.update(s0_mm=float(s0), t0_mm=float(t0), step_mm=float(self.step_mm) / k,
+                       mapping="s = s0 + col * step, t = t0 + row * step (mm, microlens "
+                               "plane)")
+        return out
+
     def _mm_per_px(self) -> float:
         cam = self.require_camera()
-        return cam._need("sensor", "pixel_pitch_mm") / cam.micro_image_scale
+        return cam.need("sensor", "pixel_pitch_mm") / cam.micro_image_scale
 
     @property
     def step_mm(self) -> float:
