@@ -246,3 +246,164 @@ def test_dense_field_warns_and_is_bounded():
     msgs = [str(x.message) for x in w if issubclass(x.category, UserWarning)]
     assert any("unassigned" in m and f"of {len(df)}" in m for m in msgs)
     assert res.warnings and res.n_unassigned > 0.1 * len(df)
+
+
+# ---- the compiled Lloyd iterations against scikit-learn (the oracle, public API only)
+
+
+def _kmeans_inputs(monkeypatch, scenes):
+    """The ``(P, k, seed, max_iter)`` of every k-means run of
+    :func:`cluster_particle_images` on the given particle-image tables."""
+    from plenoptrack.locate import cluster as cluster_mod
+
+    runs = []
+    real = cluster_mod._kmeans
+
+    def record(P, k, seed, n_init, max_iter):
+        runs.append((np.array(P, dtype=float), k, seed, max_iter))
+        return real(P, k, seed, n_init, max_iter)
+
+    monkeypatch.setattr(cluster_mod, "_kmeans", record)
+    for df in scenes:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            cluster_particle_images(df, alphas=ALPHAS, aperture_mm=D)
+    monkeypatch.undo()
+    return [r for r in runs if 1 < r[1] < len(r[0])]
+
+
+def _sklearn_lloyd(P, init, max_iter):
+    """``KMeans(init=init, n_init=1, algorithm="lloyd")`` fitted on ``P``, one thread."""
+    from sklearn.cluster import KMeans
+    from threadpoolctl import threadpool_limits
+
+    with warnings.catch_warnings(), threadpool_limits(limits=1):
+        warnings.simplefilter("ignore")  # ConvergenceWarning for duplicated points
+        return KMeans(n_clusters=len(init), init=init, n_init=1, algorithm="lloyd",
+                      max_iter=max_iter).fit(P)
+
+
+def _ours(P, init, max_iter):
+    """The compiled run on ``P`` centred as ``KMeans.fit`` centres it (and as ``_kmeans``
+    does), with scikit-learn's tolerance; centres returned in the frame of ``P``."""
+    from plenoptrack.locate._cluster_kernels import lloyd
+
+    X = np.array(P, dtype=np.float64, order="C")
+    tol = float(np.mean(np.var(X, axis=0)) * 1e-4)
+    mean = X.mean(axis=0)
+    X -= mean
+    labels, inertia, centres, n_iter = lloyd(X, init - mean, max_iter, tol)
+    return labels, inertia, centres + mean, n_iter
+
+
+def _check_equal(P, init, max_iter):
+    ref = _sklearn_lloyd(P, init, max_iter)
+    labels, inertia, centres, n_iter = _ours(P, init, max_iter)
+    assert np.array_equal(labels, ref.labels_)
+    assert abs(inertia - ref.inertia_) <= 1e-9 * max(ref.inertia_, 1e-300)
+    assert n_iter == ref.n_iter_
+    np.testing.assert_allclose(centres, ref.cluster_centers_, rtol=0, atol=1e-12)
+
+
+def test_lloyd_equals_sklearn_on_scene_inputs(rig, monkeypatch):
+    """Every k-means run of the clustering of the test scenes (two synthetic fields, one
+    of them too dense to cluster, and a rendered one), started from the k-means++ seeds
+    ``_kmeans`` draws: the compiled Lloyd run gives scikit-learn's labels, iteration
+    count, centres and inertia (measured: equal to the last bit)."""
+    from plenoptrack.locate.cluster import _kmeanspp_seeds
+
+    table = random_spheres(12, ((-3.8, 3.8), (-2.8, 2.8), (-15, 15)), seed=1,
+                           min_separation=0.1)
+    rendered, _, _ = simulate(rig, table, 1)
+    scenes = [synthetic(40, seed=3)[0], synthetic(120, seed=4, half_width=(0.5, 0.5))[0],
+              rendered]
+    runs = _kmeans_inputs(monkeypatch, scenes)
+    assert len(runs) > 100
+    for P, k, seed, max_iter in runs:
+        X = P - P.mean(axis=0)
+        idx = _kmeanspp_seeds(X, k, seed)
+        _check_equal(P, P[idx], max_iter)
+
+
+def test_lloyd_empty_centres_relocated_as_sklearn(monkeypatch):
+    """Runs that leave centres without points (duplicated initial centres, duplicated
+    points, coordinates on a coarse grid): the centres are moved to the farthest points
+    as scikit-learn moves them, and labels, iterations, centres and inertia are its."""
+    from plenoptrack.locate import _cluster_kernels as ck
+
+    relocations = []
+    real = ck._relocate_empty
+
+    def count(*args):
+        relocations.append(1)
+        return real(*args)
+
+    monkeypatch.setattr(ck, "_relocate_empty", count)
+    rng = np.random.default_rng(11)
+    for trial in range(60):
+        n = int(rng.integers(5, 700))
+        k = int(rng.integers(2, min(n, 60)))
+        P = rng.normal(size=(n, 2)) * rng.uniform(0.1, 10.0) + 50.0
+        if trial % 3 == 0:
+            P = np.round(P, 0)
+        if trial % 4 == 0:
+            P[: n // 2] = P[0]
+        init = P[rng.integers(0, n, k)].copy()
+        if trial % 2 == 0:
+            init[1::3] = init[0]  # duplicated centres: all but one start empty
+        _check_equal(P, init, 100)
+    assert len(relocations) >= 20
+
+
+def test_lloyd_pairwise_sum_is_numpys():
+    """The convergence test sums the squared centre shifts as NumPy does (pairwise): the
+    same float64 to the last bit for every length."""
+    from plenoptrack.locate._cluster_kernels import _pairwise_sum
+
+    rng = np.random.default_rng(2)
+    for n in [*range(0, 270), 511, 512, 513, 1000, 1024, 4099, 100003]:
+        a = rng.normal(size=n) * 10.0 ** rng.uniform(-8, 8, n)
+        assert _pairwise_sum(a) == a.sum(), n
+
+
+def test_kmeans_restarts_as_sklearn():
+    """``n_init > 1``: the restarts draw their seeds from one ``RandomState`` as
+    scikit-learn's do and the lowest inertia wins; on well separated clusters (no
+    rounding ties in the seeding) the labels are ``KMeans(n_init=3)``'s."""
+    from sklearn.cluster import KMeans
+    from threadpoolctl import threadpool_limits
+
+    from plenoptrack.locate.cluster import _kmeans
+
+    rng = np.random.default_rng(5)
+    for trial in range(12):
+        k = int(rng.integers(3, 30))
+        centres = rng.uniform(-50, 50, (k, 2))
+        P = centres[rng.integers(0, k, 40 * k)] + rng.normal(0, 0.5, (40 * k, 2))
+        seed = int(rng.integers(0, 100))
+        with threadpool_limits(limits=1):
+            ref = KMeans(n_clusters=k, init="k-means++", n_init=3, random_state=seed,
+                         max_iter=100, algorithm="lloyd").fit(P)
+        assert np.array_equal(_kmeans(P, k, seed, 3, 100), ref.labels_), trial
+
+
+def test_clustering_does_not_import_sklearn():
+    """scikit-learn is only the tests' oracle: clustering a field in a fresh interpreter
+    leaves it unimported (``import sklearn.cluster`` alone took ~0.6-1.7 s of every
+    command-line call)."""
+    import subprocess
+    import sys
+
+    code = ("import sys, numpy as np, pandas as pd\n"
+            "from plenoptrack.locate.cluster import cluster_particle_images\n"
+            "rng = np.random.default_rng(0)\n"
+            "n = 400\n"
+            "df = pd.DataFrame({'view': np.arange(n) % 20, 'u_mm': rng.normal(size=n),\n"
+            "                   'v_mm': rng.normal(size=n), 's_mm': rng.normal(size=n),\n"
+            "                   't_mm': rng.normal(size=n)})\n"
+            "cluster_particle_images(df, alphas=[0.98, 1.0, 1.02], aperture_mm=26.25,\n"
+            "                        warn_fraction=1.0)\n"
+            "print(sorted(m for m in sys.modules if m.split('.')[0] == 'sklearn'))\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       timeout=600, check=True)
+    assert r.stdout.strip() == "[]"

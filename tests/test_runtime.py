@@ -35,3 +35,122 @@ def test_freed_frame_memory_stays_with_the_process():
 def test_other_platforms_are_left_alone(monkeypatch):
     monkeypatch.setattr(sys, "platform", "darwin")
     assert retain_freed_memory() is False
+
+
+# ---- precompile: every kernel listed, the listed signatures are those used
+
+
+def _package_kernels() -> set[str]:
+    """``"module:function"`` of every numba kernel defined in the package."""
+    import importlib
+    import pkgutil
+
+    from numba.extending import is_jitted
+
+    import plenoptrack
+
+    out = set()
+    for info in pkgutil.walk_packages(plenoptrack.__path__, "plenoptrack."):
+        mod = importlib.import_module(info.name)
+        for value in vars(mod).values():
+            if is_jitted(value) and value.py_func.__module__ == info.name:
+                out.add(f"{info.name}:{value.py_func.__qualname__}")
+    return out
+
+
+def test_every_kernel_is_listed_for_precompile():
+    """Each kernel of the package is compiled by ``precompile`` (with its signatures),
+    compiled into its callers, or named as compiled on first use; no listed name is
+    stale."""
+    from plenoptrack._precompile import CALLEES, KERNELS, UNLISTED
+
+    listed = set(KERNELS) | CALLEES | UNLISTED
+    assert not (set(KERNELS) & CALLEES) and not (set(KERNELS) & UNLISTED)
+    assert _package_kernels() == listed
+    assert all(len(sigs) >= 1 for sigs in KERNELS.values())
+
+
+def _python(code: str, env: dict[str, str]) -> str:
+    import subprocess
+
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       env=env, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return r.stdout.strip().splitlines()[-1]
+
+
+def test_precompile_fills_an_empty_cache_that_clustering_then_loads(tmp_path):
+    """From an empty cache (``NUMBA_CACHE_DIR``): ``precompile`` of the clustering modules
+    compiles their listed signatures; a fresh process clustering a particle-image table
+    then loads every kernel it calls from that cache and compiles none; a second
+    ``precompile`` only loads."""
+    import json
+    import os
+
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "cache"))
+    pre = ("import json\n"
+           "from plenoptrack.runtime import precompile\n"
+           "r = precompile(jobs=1, modules=['plenoptrack.locate.cluster',\n"
+           "                                'plenoptrack.locate._cluster_kernels'])\n"
+           "print(json.dumps([len(r.compiled), len(r.loaded), r.failed]))\n")
+    assert json.loads(_python(pre, env)) == [3, 0, []]
+    use = ("import json, sys, numpy as np, pandas as pd\n"
+           "from numba.extending import is_jitted\n"
+           "from plenoptrack.locate import cluster, _cluster_kernels\n"
+           "rng = np.random.default_rng(0)\n"
+           "gx, gy = np.meshgrid(np.arange(6) * 1.5, np.arange(5) * 1.5)\n"
+           "pos = np.column_stack([gx.ravel(), gy.ravel()])  # 30 points 1.5 mm apart\n"
+           "view = np.tile(np.arange(20), 30)\n"
+           "uv = rng.uniform(-3, 3, (20, 2))[view]\n"
+           "st = np.repeat(pos, 20, axis=0) + 0.01 * uv\n"
+           "df = pd.DataFrame({'view': view, 'u_mm': uv[:, 0], 'v_mm': uv[:, 1],\n"
+           "                   's_mm': st[:, 0], 't_mm': st[:, 1]})\n"
+           "res = cluster.cluster_particle_images(df, alphas=[0.99, 1.0, 1.01],\n"
+           "                                      aperture_mm=26.25)\n"
+           "hits = misses = 0\n"
+           "for mod in (cluster, _cluster_kernels):\n"
+           "    for v in vars(mod).values():\n"
+           "        if is_jitted(v):\n"
+           "            hits += sum(v.stats.cache_hits.values())\n"
+           "            misses += sum(v.stats.cache_misses.values())\n"
+           "print(json.dumps([res.n_particles, hits, misses]))\n")
+    n_particles, hits, misses = json.loads(_python(use, env))
+    assert n_particles == 30  # each point seen in 20 views
+    assert misses == 0 and hits == 3
+    assert json.loads(_python(pre, env)) == [0, 3, []]
+
+
+def test_precompile_reports_bad_entries_and_goes_on(monkeypatch):
+    """A listed kernel that no longer exists or no longer takes the listed arguments is
+    reported (it compiles on first use, as without precompile), not raised."""
+    from numba import types
+
+    from plenoptrack import _precompile
+
+    monkeypatch.setitem(_precompile.KERNELS, "plenoptrack.segment:_offset_labels",
+                        [(types.int64,)])
+    monkeypatch.setitem(_precompile.KERNELS, "plenoptrack.segment:_no_such_kernel",
+                        [(types.int64,)])
+    rep = _precompile._compile_module(["plenoptrack.segment:_offset_labels",
+                                       "plenoptrack.segment:_no_such_kernel"])
+    assert [name for name, _ in rep.failed] == ["plenoptrack.segment:_offset_labels",
+                                               "plenoptrack.segment:_no_such_kernel"]
+    assert "Signature mismatch" in rep.failed[0][1] and "AttributeError" in rep.failed[1][1]
+    assert not rep.compiled and not rep.loaded
+
+
+def test_exit_now_flushes_and_skips_teardown(tmp_path):
+    """``exit_now``: the exit status given, buffered output written, ``atexit`` handlers
+    (and the interpreter's teardown) skipped."""
+    import subprocess
+
+    code = ("import atexit, sys\n"
+            "from plenoptrack.runtime import exit_now\n"
+            "atexit.register(lambda: print('atexit ran'))\n"
+            "sys.stdout.write('partial line')\n"
+            "sys.stderr.write('to stderr')\n"
+            "exit_now(3)\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 3
+    assert r.stdout == "partial line" and r.stderr == "to stderr"

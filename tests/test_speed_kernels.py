@@ -12,7 +12,7 @@ import pytest
 from plenoptrack.calibration import polynomial as poly_mod
 from plenoptrack.calibration.polynomial import Polynomial, exponents
 from plenoptrack.lightfield.decode import decode, decode_white
-from plenoptrack.locate.cluster import _kmeans, _one_openmp_thread
+from plenoptrack.locate.cluster import _kmeans
 from plenoptrack.segment import _robust_level
 
 
@@ -22,17 +22,18 @@ def _clustered(rng, n, k, spread, offset=100.0):
 
 
 def test_kmeans_labels_equal_sklearn():
-    """The compiled k-means++ seeding and the single Lloyd run give scikit-learn's labels
+    """The compiled k-means++ seeding and the compiled Lloyd run give scikit-learn's labels
     (same random draws, same greedy choices), including ties (duplicated points,
     coordinates on a coarse grid, tight pairs). The distances are summed in another order
     than its BLAS products, so where two candidate centres have equal potential up to
     rounding the choice may differ: then the clustering is another local optimum of
     k-means of about the same inertia (3 of these 40 runs, within 4 %)."""
     from sklearn.cluster import KMeans
+    from threadpoolctl import threadpool_limits
 
     rng = np.random.default_rng(3)
     equal = 0
-    with _one_openmp_thread():
+    with threadpool_limits(limits=1):  # scikit-learn's single-threaded sums, as _kmeans
         for trial in range(40):
             n = int(rng.integers(15, 1500))
             k = int(rng.integers(2, min(n, 120)))

@@ -13,15 +13,27 @@ what it frees for the next frame instead.
 The command-line tool calls it at start-up; a Python program that processes many frames
 can call it once (it changes the allocator for the whole process: memory freed after a
 frame stays with the process, so its resident size stays near the peak of one frame).
+
+:func:`precompile` compiles every numba kernel the command-line verbs use into numba's
+cache (``plenoptrack compile``, part of the installation): without it the first call of
+each verb after an installation compiles its kernels (~1 min for ``locate``).
+:func:`exit_now` ends a command-line process without the interpreter's teardown.
 """
 
 from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import os
 import sys
+from typing import TYPE_CHECKING
 
-__all__ = ["retain_freed_memory"]
+if TYPE_CHECKING:
+    from collections.abc import Callable, Iterable
+
+    from plenoptrack._precompile import PrecompileReport
+
+__all__ = ["exit_now", "precompile", "retain_freed_memory"]
 
 # glibc mallopt parameters (malloc.h)
 _M_TRIM_THRESHOLD = -1
@@ -61,3 +73,52 @@ def retain_freed_memory(max_block_bytes: int = 1 << 30) -> bool:
     ok = mallopt(_M_MMAP_THRESHOLD, block) == 1
     ok &= mallopt(_M_TRIM_THRESHOLD, 2**31 - 1) == 1
     return bool(ok)
+
+
+def precompile(*, jobs: int | None = None, modules: Iterable[str] | None = None,
+               progress: Callable[[str], None] | None = None) -> PrecompileReport:
+    """Compile every numba kernel the command-line verbs call into numba's cache.
+
+    Afterwards the first ``locate``, ``calibrate fit``, ``mla calibrate``, ``views``,
+    ``refocus``, ``focal-stack`` and ``simulate`` of a process load their kernels
+    (~0.3 s in all) instead of compiling them (40-140 s for ``locate`` alone). Kernels
+    already in a valid cache are only loaded; the cache is the one the package uses
+    (``__pycache__`` next to the sources, or ``NUMBA_CACHE_DIR``). Run it after installing
+    or upgrading plenoptrack or numba (the cache is per numba version and CPU).
+
+    Parameters
+    ----------
+    jobs : int, optional
+        Worker processes compiling side by side (default: the CPU count, at most 4).
+    modules : iterable of str, optional
+        Only the kernels of these modules, e.g. ``["plenoptrack.segment"]``.
+    progress : callable, optional
+        Called with one line per module done.
+
+    Returns
+    -------
+    PrecompileReport
+        Counts of compiled / loaded signatures, failures, time (s); see
+        :mod:`plenoptrack._precompile`.
+    """
+    from plenoptrack._precompile import precompile as _precompile
+
+    return _precompile(jobs=jobs, modules=modules, progress=progress)
+
+
+def exit_now(code: int = 0) -> None:
+    """End the process at once with exit status ``code``, after flushing standard output
+    and error.
+
+    Python's teardown after a ``locate`` (collecting and freeing ~10^5 objects of numpy,
+    pandas, scipy and numba, the compiled kernels' code) took 0.3-0.45 s of each
+    command-line call on a 2-core machine. ``atexit`` handlers do not run: call it only
+    when every output file is closed (the command-line verbs write atomically and close
+    their files before returning).
+    """
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError, AttributeError):  # closed or replaced streams
+            pass
+    os._exit(int(code))

@@ -539,11 +539,12 @@ def _split_kernel(lab, idx, view, bbox, h, min_piece, piece, count):  # pragma: 
         count[q] = cnt
 
 
-@njit(parallel=True, cache=True)
+@njit(cache=True)
 def _relabel_pieces(lab, piece, idx, view, bbox, first):  # pragma: no cover - numba
     """Pieces 2..k of region ``idx[q]`` get labels ``first[q] + 1, ...``; piece 1 keeps
-    the region's label."""
-    for q in prange(len(idx)):
+    the region's label. Serial: it visits only the bounding boxes of the split regions
+    (< 1 ms per 1.7 MP frame), and the threaded version took 0.5 s longer to compile."""
+    for q in range(len(idx)):
         i = idx[q]
         L = i + 1
         m = view[i]
@@ -563,10 +564,13 @@ def _find_root(parent, x):  # pragma: no cover - numba
     return x
 
 
-@njit(parallel=True, cache=True)
+@njit(cache=True)
 def _offset_labels(lab, offsets):  # pragma: no cover - numba
+    """``lab[m] += offsets[m]`` where ``lab[m] != 0``, in place. Serial: one pass over
+    the labels (~1 ms per 1.7 MP frame, threads saved a few ms at 29 MP) and the threaded
+    version took 0.5 s longer to compile."""
     n_v, n_r, n_c = lab.shape
-    for m in prange(n_v):
+    for m in range(n_v):
         o = offsets[m]
         for r in range(n_r):
             for c in range(n_c):

@@ -31,7 +31,6 @@ from typing import Literal
 import numpy as np
 import pandas as pd
 from numba import njit
-from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from plenoptrack.errors import PlenoptrackError
@@ -60,6 +59,8 @@ def flatten_background(image: np.ndarray, size_px: int) -> np.ndarray:
         ``image - mean`` where the mean is taken over the valid pixels of the window
         (normalised convolution); NaN where the input is NaN.
     """
+    from scipy import ndimage
+
     img = np.asarray(image, dtype=np.float64)
     valid = np.isfinite(img)
     filled = np.where(valid, img, 0.0)
@@ -131,6 +132,7 @@ def find_dots(
     PlenoptrackError
         For a non-2-D image, an unknown method or an image without valid pixels.
     """
+    from scipy import ndimage
     from skimage.measure import label
 
     img = np.asarray(view_image, dtype=np.float64)

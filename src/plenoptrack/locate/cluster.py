@@ -3,8 +3,9 @@
 Every particle image ``(u, v, s_m, t_m)`` (one row of
 :func:`plenoptrack.segment.find_particle_images`) is refocused to a set of planes
 ``alpha`` with seed Eq. 14, ``s' = u + (s_m - u) alpha``, ``t' = v + (t_m - v) alpha``. At
-the plane nearest a particle's depth its images form a tight cluster; k-means (scikit-learn
-``KMeans``, k-means++ initialisation, fixed seed) with ``k`` = the largest number of
+the plane nearest a particle's depth its images form a tight cluster; k-means (scikit-learn's
+``KMeans`` computation, k-means++ initialisation, fixed seed, compiled here:
+:mod:`plenoptrack.locate._cluster_kernels`) with ``k`` = the largest number of
 images in one view finds the clusters, and a cluster smaller than the plane's size
 threshold ``T`` is accepted as a particle and its images removed from the planes that
 follow. Planes are visited from the smallest to the largest ``T``; then, while images
@@ -60,7 +61,7 @@ Departures from the seed, to make the result robust and the work bounded
   centre lies in the tile's core are judged. A tight cluster lies entirely in the tile
   holding its centre, so the accepted clusters are those of a global k-means (checked in
   ``benchmarks/bench_segment_cluster.py``) at a fraction of the cost (k-means is
-  O(n k) per iteration: 48,000 images with k = 500 take ~1-3 s per plane with
+  O(n k) per iteration: 48,000 images with k = 500 took ~1-3 s per plane with
   scikit-learn on two cores). Fields with ``k <= 1.5 tile_particles`` use one tile, i.e.
   the global k-means of the seed.
 * The second loop stops after ``patience`` increments of ``k`` that accepted nothing, when
@@ -81,6 +82,7 @@ import pandas as pd
 from numba import njit
 
 from plenoptrack.errors import PlenoptrackError
+from plenoptrack.locate._cluster_kernels import lloyd
 
 __all__ = ["ClusterResult", "cluster_particle_images", "project_to_plane", "size_thresholds"]
 
@@ -185,26 +187,6 @@ def size_thresholds(alphas: np.ndarray, aperture_mm: float, factor: float = 1.2)
 
 
 @njit(cache=True)
-def _cluster_sizes(x, y, order, starts):  # pragma: no cover - numba
-    """Largest pairwise distance within each cluster; members of cluster ``j`` are
-    ``order[starts[j]:starts[j + 1]]``."""
-    nk = len(starts) - 1
-    out = np.zeros(nk)
-    for j in range(nk):
-        a, b = starts[j], starts[j + 1]
-        best = 0.0
-        for p in range(a, b):
-            ip = order[p]
-            for q in range(p + 1, b):
-                iq = order[q]
-                d = (x[ip] - x[iq]) ** 2 + (y[ip] - y[iq]) ** 2
-                if d > best:
-                    best = d
-        out[j] = math.sqrt(best)
-    return out
-
-
-@njit(cache=True)
 def _trim_clusters(x, y, order, starts, limit, max_trim):  # pragma: no cover - numba
     """Largest core of each cluster smaller than ``limit``, trimming at most ``max_trim``
     (a fraction) of its members, farthest from the cluster median first.
@@ -251,20 +233,22 @@ def _group(labels: np.ndarray, k: int):
     return order.astype(np.int64), starts
 
 
-def _kmeanspp_seeds(X: np.ndarray, k: int, seed: int) -> np.ndarray:
+def _kmeanspp_seeds(X: np.ndarray, k: int, seed: int | np.random.RandomState) -> np.ndarray:
     """Indices into ``X`` of scikit-learn's k-means++ seeds for ``KMeans(n_clusters=k,
     random_state=seed)`` (unit weights), ``X`` (n, d) centred as its ``fit`` centres
     the data.
 
     The steps of its ``_kmeans_plusplus`` (greedy, ``2 + log k`` candidates per centre)
-    with the same draws from ``RandomState(seed)``, compiled (:func:`_kmeanspp_kernel`):
-    the per-centre NumPy calls cost more than the arithmetic for the small tiles here.
-    The distances are summed in another order than its BLAS products, so a choice
-    between candidates of equal potential up to rounding may differ; candidates at the
-    same coordinates (duplicated points) are told apart as it does, by their order."""
+    with the same draws from ``RandomState(seed)`` (or from the given ``RandomState``,
+    which is advanced as scikit-learn advances its own between the ``n_init`` runs),
+    compiled (:func:`_kmeanspp_kernel`): the per-centre NumPy calls cost more than the
+    arithmetic for the small tiles here. The distances are summed in another order than
+    its BLAS products, so a choice between candidates of equal potential up to rounding
+    may differ; candidates at the same coordinates (duplicated points) are told apart as
+    it does, by their order."""
     n = len(X)
     trials = 2 + int(np.log(k))
-    rs = np.random.RandomState(seed)
+    rs = seed if isinstance(seed, np.random.RandomState) else np.random.RandomState(seed)
     first = rs.choice(n, p=np.full(n, 1.0 / n))
     u = rs.uniform(size=(max(k - 1, 0), trials))
     xx = np.einsum("ij,ij->i", X, X)  # sklearn row_norms(X, squared=True)
@@ -301,7 +285,10 @@ def _kmeanspp_kernel(X, xx, first, u, k):  # pragma: no cover - numba
     idx = np.empty(k, dtype=np.int64)
     idx[0] = first
     closest = np.empty(n)
-    pot = _sq_dist(X, xx, first, np.full(n, np.inf), closest)
+    cap = np.empty(n)
+    for i in range(n):
+        cap[i] = np.inf
+    pot = _sq_dist(X, xx, first, cap, closest)
     cum = np.empty(n)
     dist = np.empty((trials, n))
     cand = np.empty(trials, dtype=np.int64)
@@ -311,7 +298,16 @@ def _kmeanspp_kernel(X, xx, first, u, k):  # pragma: no cover - numba
             s += closest[i]
             cum[i] = s
         for t in range(trials):
-            cand[t] = min(np.searchsorted(cum, u[c - 1, t] * pot), n - 1)
+            # np.searchsorted(cum, v) (side "left"): the first i with cum[i] >= v
+            v = u[c - 1, t] * pot
+            lo, hi = 0, n
+            while lo < hi:
+                mid = (lo + hi) // 2
+                if cum[mid] < v:
+                    lo = mid + 1
+                else:
+                    hi = mid
+            cand[t] = min(lo, n - 1)
         best = 0
         best_pot = np.inf
         for t in range(trials):
@@ -320,61 +316,45 @@ def _kmeanspp_kernel(X, xx, first, u, k):  # pragma: no cover - numba
                 best_pot = cp
                 best = t
         pot = best_pot
-        closest[:] = dist[best]
+        for i in range(n):
+            closest[i] = dist[best, i]
         idx[c] = cand[best]
     return idx
 
 
-def _sklearn_lloyd():
-    """scikit-learn's single Lloyd run without its thread-limiting decorator (the caller
-    limits the threads once for all runs), or None when this scikit-learn lacks it."""
-    try:
-        from sklearn.cluster._kmeans import _kmeans_single_lloyd
-    except ImportError:  # pragma: no cover - other scikit-learn versions
-        return None
-    return getattr(_kmeans_single_lloyd, "__wrapped__", _kmeans_single_lloyd)
+def _same_clustering(a: np.ndarray, b: np.ndarray, k: int) -> bool:
+    """scikit-learn's ``_is_same_clustering``: every label of ``a`` maps to one label of
+    ``b``."""
+    return len(np.unique(a * k + b)) == len(np.unique(a))
 
 
 def _kmeans(P: np.ndarray, k: int, seed: int, n_init: int, max_iter: int) -> np.ndarray:
     """Labels of ``KMeans(n_clusters=k, init="k-means++", n_init=n_init,
     random_state=seed, max_iter=max_iter, algorithm="lloyd").fit_predict(P)``.
 
-    For ``n_init = 1`` the same computation is done here step by step as its ``fit`` does
-    it (centring, tolerance, the k-means++ seeding of :func:`_kmeanspp_seeds`, one
-    single-threaded Lloyd run), without the per-call validation, which for the hundreds
-    of small runs of a frame cost more than the clustering. The labels are scikit-learn's
-    but where rounding decides between candidate seeds (:func:`_kmeanspp_seeds`)."""
+    The same computation done here step by step as its ``fit`` does it (centring,
+    tolerance, the k-means++ seeding of :func:`_kmeanspp_seeds`, single-threaded Lloyd
+    runs of :func:`plenoptrack.locate._cluster_kernels.lloyd`, the best of ``n_init``
+    runs by inertia as it picks it), without the per-call validation, which for the
+    hundreds of small runs of a frame cost more than the clustering, and without
+    importing scikit-learn. The labels are scikit-learn's but where rounding decides
+    between candidate seeds (:func:`_kmeanspp_seeds`) or between equidistant centres
+    (:mod:`plenoptrack.locate._cluster_kernels`)."""
     if k >= len(P):
         return np.arange(len(P), dtype=np.int64)
     if k <= 1:
         return np.zeros(len(P), dtype=np.int64)
-    lloyd = _sklearn_lloyd() if n_init == 1 else None
-    if lloyd is not None:
-        X = np.array(P, dtype=np.float64, order="C")
-        tol = float(np.mean(np.var(X, axis=0)) * 1e-4)  # sklearn _tolerance(X, 1e-4)
-        X -= X.mean(axis=0)
-        centres = X[_kmeanspp_seeds(X, k, seed)]
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            labels = lloyd(X, np.ones(len(X)), centres, max_iter=max_iter, verbose=False,
-                           tol=tol, n_threads=1)[0]
-        return np.asarray(labels, dtype=np.int64)
-    from sklearn.cluster import KMeans
-
-    km = KMeans(n_clusters=k, init="k-means++", n_init=n_init, random_state=seed,
-                max_iter=max_iter, algorithm="lloyd")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # ConvergenceWarning: fewer distinct points than k
-        return km.fit_predict(P).astype(np.int64)
-
-
-def _one_openmp_thread():
-    """A context limiting OpenMP (scikit-learn's k-means) and BLAS to one thread: the runs
-    here are small (a tile), and on a loaded 2-core machine OpenMP's spinning barriers
-    made a 3 ms run take up to 0.8 s."""
-    from threadpoolctl import threadpool_limits
-
-    return threadpool_limits(limits=1)
+    X = np.array(P, dtype=np.float64, order="C")
+    tol = float(np.mean(np.var(X, axis=0)) * 1e-4)  # sklearn _tolerance(X, 1e-4)
+    X -= X.mean(axis=0)
+    rs = np.random.RandomState(seed)
+    best, best_inertia = None, math.inf
+    for _ in range(n_init):
+        centres = X[_kmeanspp_seeds(X, k, rs)]
+        labels, inertia, _, _ = lloyd(X, centres, max_iter, tol)
+        if best is None or (inertia < best_inertia and not _same_clustering(labels, best, k)):
+            best, best_inertia = labels, inertia
+    return best
 
 
 def _tiles(P: np.ndarray, k: int, tile_particles: int, margin: float):
@@ -583,19 +563,18 @@ def cluster_particle_images(
                     accepted += 1
         return accepted
 
-    with _one_openmp_thread():
-        visit_planes(0)
-        k0 = res.k_initial
-        extra_max = min(k0, 10) if max_extra_k is None else int(max_extra_k)
-        idle = 0
-        extra = 0
-        while extra < extra_max and idle < patience:
-            free = np.flatnonzero(raw_label < 0)
-            if len(free) < min_views or len(np.unique(view[free])) < min_views:
-                break
-            extra += 1
-            got = visit_planes(extra)
-            idle = 0 if got else idle + 1
+    visit_planes(0)
+    k0 = res.k_initial
+    extra_max = min(k0, 10) if max_extra_k is None else int(max_extra_k)
+    idle = 0
+    extra = 0
+    while extra < extra_max and idle < patience:
+        free = np.flatnonzero(raw_label < 0)
+        if len(free) < min_views or len(np.unique(view[free])) < min_views:
+            break
+        extra += 1
+        got = visit_planes(extra)
+        idle = 0 if got else idle + 1
 
     # ---- clean-up: fragments, repeated views, shape restriction, min_views
     n_cl = len(cluster_plane)

@@ -47,7 +47,6 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 from numba import njit, prange
-from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from plenoptrack.calibration.model import LightFieldModel
@@ -328,6 +327,7 @@ def _measure_one(patch: np.ndarray, h: float, dark: bool, method: str,
     ``foreign``: pixels that belong to neighbouring particles (nearer to their centres);
     they are cut off the particle's region and its contrast window.
     """
+    from scipy import ndimage
     from skimage.filters import threshold_otsu
     from skimage.measure import label
 

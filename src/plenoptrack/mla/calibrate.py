@@ -38,7 +38,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from numba import njit, prange
-from scipy import ndimage
 
 from plenoptrack.camera import Camera
 from plenoptrack.errors import PlenoptrackError
@@ -298,6 +297,8 @@ def _canonical_basis(a: np.ndarray, layout: str) -> np.ndarray:
 
 def _detect_lattice(img: np.ndarray, layout: str | None, source) -> _Lattice:
     """Layout, basis and origin of the micro-image lattice from the power spectrum."""
+    from scipy import ndimage
+
     rs, cs = _crop_window(img, DETECT_CROP_PX)
     patch = img[rs, cs].astype(np.float64)
     ch, cw = patch.shape
@@ -531,6 +532,8 @@ def _background_map(img: np.ndarray, pitch: float) -> tuple[np.ndarray, int, int
 
 def _background_at(bgmap: tuple[np.ndarray, int, int], pts: np.ndarray) -> np.ndarray:
     """Bilinear interpolation of the block background map at points ``(x_px, y_px)``."""
+    from scipy import ndimage
+
     level, by, bx = bgmap
     nby, nbx = level.shape
     fy = np.clip((pts[:, 1] - (by - 1) / 2) / by, 0, nby - 1)
@@ -563,6 +566,8 @@ def _enumerate(grid: MicrolensGrid) -> np.ndarray:
 
 def _lit_area(ij: np.ndarray, lit: np.ndarray) -> np.ndarray:
     """Lit nodes plus the unlit nodes they enclose (holes), in lattice-index space."""
+    from scipy import ndimage
+
     lo = ij.min(axis=0)
     shape = tuple(ij.max(axis=0) - lo + 1)
     m = np.zeros(shape, bool)
