@@ -18,7 +18,6 @@ from dataclasses import dataclass
 from typing import Any, ClassVar
 
 import numpy as np
-from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from plenoptrack.calibration.model import LightFieldModel
@@ -96,6 +95,8 @@ class ThinLensModel(LightFieldModel):
 
         p0 = np.zeros(6)
         p0[5] = -float(np.median(xyz[:, 2]))
+        from scipy.optimize import least_squares  # imported here: 0.07 s of every start
+
         sol = least_squares(residual, p0, method="lm", x_scale=np.r_[0.01, 0.01, 0.01,
                                                                      1.0, 1.0, 1.0])
         return cls(lens, sol.x[:3], sol.x[3:], vol)

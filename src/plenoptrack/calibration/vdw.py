@@ -26,7 +26,6 @@ from typing import Any, ClassVar, Literal
 
 import numpy as np
 import pandas as pd
-from scipy import ndimage
 
 from plenoptrack.calibration.model import LightFieldModel
 from plenoptrack.calibration.polynomial import Polynomial, PolynomialModel, check_planes
@@ -55,6 +54,8 @@ MIN_VALID = 0.6
 
 def _metric_image(img: np.ndarray, metric: str) -> np.ndarray:
     """Per-pixel focus measure of a refocused image (NaN propagates to neighbours)."""
+    from scipy import ndimage
+
     if metric == "tenengrad":
         gx = ndimage.sobel(img, axis=1, mode="nearest")
         gy = ndimage.sobel(img, axis=0, mode="nearest")

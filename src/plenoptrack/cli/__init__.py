@@ -40,6 +40,24 @@ def _root(
     """Calibrated 3D particle measurements from a single unfocused plenoptic camera."""
 
 
+@app.command("compile")
+def compile_cmd(
+    jobs: int = typer.Option(None, help="Worker processes (default: CPUs, at most 4)."),
+) -> None:
+    """Compile every numba kernel the verbs use into numba's cache (once per install).
+
+    Without it the first call of each verb after an installation compiles its kernels
+    (about 45 s for `locate`); after it every verb loads them in well under a second.
+    The README's install line runs it.
+    """
+    from plenoptrack.runtime import precompile
+
+    report = precompile(jobs=jobs, progress=lambda line: typer.echo(line, err=True))
+    typer.echo(report.summary())
+    if report.failed:
+        raise typer.Exit(1)
+
+
 def _register() -> None:
     from plenoptrack.cli import calibrate, lightfield, locate, mla, simulate, theory
 
@@ -59,19 +77,36 @@ def _show_warning(message, category, filename, lineno, file=None, line=None):  #
 
 
 def main(argv: list[str] | None = None) -> None:
-    """Entry point of the console script; exits 2 with one line on bad input."""
+    """Entry point of the console script; exits 2 with one line on bad input.
+
+    Called with ``argv=None`` (the console script, ``python -m plenoptrack``) the process
+    ends without the interpreter's teardown (:func:`plenoptrack.runtime.exit_now`: 0.3-0.45 s
+    of freeing numpy / pandas / numba objects after a ``locate``); every verb has closed
+    its output files by then. Called with a list (tests, other programs) it raises
+    ``SystemExit`` as usual.
+    """
+    code = _run(argv)
+    if argv is None:
+        from plenoptrack.runtime import exit_now
+
+        exit_now(code)
+    sys.exit(code)
+
+
+def _run(argv: list[str] | None) -> int:
+    """Run a command; its exit status (0, 1, 2 bad input, 130 interrupted)."""
     from plenoptrack.runtime import retain_freed_memory
 
     warnings.showwarning = _show_warning
     retain_freed_memory()  # frames of a batch reuse the memory of the previous one
     try:
         rv = app(args=argv, standalone_mode=False)
-        sys.exit(rv if isinstance(rv, int) else 0)
+        return rv if isinstance(rv, int) else 0
     except typer.Exit as exc:
-        sys.exit(exc.exit_code)
+        return exc.exit_code
     except typer.Abort:
         print("error: aborted", file=sys.stderr)
-        sys.exit(130)
+        return 130
     except _CLICK_ERRORS as exc:  # usage errors: bad option, missing argument
         hint = ""
         ctx = getattr(exc, "ctx", None)
@@ -80,13 +115,13 @@ def main(argv: list[str] | None = None) -> None:
         msg = exc.format_message()
         if msg:  # "no arguments" prints the help and has no message
             print(f"error: {msg}{hint}", file=sys.stderr)
-        sys.exit(2)
+        return 2
     except PlenoptrackError as exc:
         print(f"error: {exc}", file=sys.stderr)
-        sys.exit(2)
+        return 2
     except MemoryError:
         print("error: out of memory", file=sys.stderr)
-        sys.exit(2)
+        return 2
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
-        sys.exit(130)
+        return 130
