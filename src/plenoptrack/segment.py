@@ -58,6 +58,7 @@ import numpy as np
 import pandas as pd
 from numba import njit, prange
 
+from plenoptrack._shared import otsu_from_histogram
 from plenoptrack.errors import PlenoptrackError
 
 Centroid = Literal["weighted", "binary"]
@@ -636,10 +637,8 @@ def flatten_views(images: np.ndarray, window_px: int) -> np.ndarray:
 
 
 def _otsu_per_view(sig: np.ndarray) -> np.ndarray:
-    """Otsu threshold of each view's finite values: skimage ``threshold_otsu`` on the
-    256-bin histogram over the view's range (what ``threshold_otsu(values)`` computes)."""
-    from skimage.filters import threshold_otsu
-
+    """Otsu threshold of each view's finite values: Otsu on the 256-bin histogram over
+    the view's range (what skimage's ``threshold_otsu(values)`` computes)."""
     n = sig.shape[0]
     lo, hi = np.empty(n), np.empty(n)
     hist = np.zeros((n, _NBINS), dtype=np.int64)
@@ -651,7 +650,7 @@ def _otsu_per_view(sig: np.ndarray) -> np.ndarray:
         centres = lo[m] + width * (np.arange(_NBINS) + 0.5) / _NBINS
         if np.count_nonzero(hist[m]) < 2:
             continue
-        out[m] = float(threshold_otsu(hist=(hist[m], centres)))
+        out[m] = otsu_from_histogram(hist[m], centres)
     return out
 
 

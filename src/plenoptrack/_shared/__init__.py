@@ -1,0 +1,5 @@
+"""Helpers used by several pipeline stages (image thresholds, ...)."""
+
+from plenoptrack._shared.threshold import otsu_from_histogram
+
+__all__ = ["otsu_from_histogram"]

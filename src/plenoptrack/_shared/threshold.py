@@ -1,0 +1,56 @@
+"""Otsu's threshold from a histogram, without importing scikit-image.
+
+Particle segmentation thresholds every view of every frame from a 256-bin histogram;
+importing ``skimage.filters`` for that costs 0.04 s of every command-line start.
+:func:`otsu_from_histogram` computes what ``skimage.filters.threshold_otsu(hist=...)``
+computes, with the same arithmetic (float32 counts, cumulative class weights and means,
+the between-class variance of each split), so the thresholds are bit-identical;
+``tests/test_shared.py`` checks it against scikit-image.
+
+References
+----------
+.. [1] N. Otsu, "A threshold selection method from gray-level histograms", IEEE Trans.
+   Systems, Man, and Cybernetics 9 (1979) 62-66.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def otsu_from_histogram(counts: np.ndarray, centres: np.ndarray) -> float:
+    """Otsu's threshold of a histogram: the bin centre that maximises the between-class
+    variance of the split below / above it.
+
+    Parameters
+    ----------
+    counts : ndarray, shape (n_bins,)
+        Counts per bin (empty bins at either end are ignored).
+    centres : ndarray, shape (n_bins,)
+        Bin centres, in the units of the thresholded values.
+
+    Returns
+    -------
+    float
+        The threshold (a bin centre): values above it are one class.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> otsu_from_histogram(np.array([5, 9, 1, 0, 1, 8, 4]), np.arange(7.0))
+    2.0
+    """
+    c = np.asarray(counts)
+    x = np.asarray(centres)
+    if c[0] == 0 or c[-1] == 0:
+        lit = c > 0
+        lo = int(np.argmax(lit))
+        hi = lit.size - int(np.argmax(lit[::-1]))
+        c, x = c[lo:hi], x[lo:hi]
+    c = c.astype(np.float32, copy=False)
+    w_lo = np.cumsum(c)
+    w_hi = np.cumsum(c[::-1])[::-1]
+    m_lo = np.cumsum(c * x) / w_lo
+    m_hi = (np.cumsum((c * x)[::-1]) / w_hi[::-1])[::-1]
+    between = w_lo[:-1] * w_hi[1:] * (m_lo[:-1] - m_hi[1:]) ** 2
+    return float(x[int(np.argmax(between))])
