@@ -9,8 +9,9 @@ and refocused by pixel-unit shift (``docs/conventions.md``, "Refocusing in pixel
 units"). The middle shift is where the views agree best on the letters (least variance
 across shifted views); the outer two are 2.5 either side of it. Top row: K = 1 (one
 pixel per microlens, 25 x 18 px); bottom row: the same planes supersampled K = 4
-(97 x 69 px). The script prints the sharpness (Tenengrad) of the letter region and the
-refocus times.
+(97 x 69 px). The script prints the sharpness (Tenengrad) of the letter region over a
+sweep of shifts and the refocus times, and saves them to
+``benchmarks/results/letters_refocus.json``.
 
 Run: ``python benchmarks/make_letters_figure.py [--data DIR] [-o docs/images/letters_refocus.png]``.
 """
@@ -18,6 +19,7 @@ Run: ``python benchmarks/make_letters_figure.py [--data DIR] [-o docs/images/let
 from __future__ import annotations
 
 import argparse
+import sys
 import time
 from pathlib import Path
 
@@ -94,6 +96,50 @@ def main() -> None:
     args.out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(args.out, dpi=110)
     print(f"wrote {args.out}")
+    _sweep(v)
+
+
+def _letters(v, img: np.ndarray, k: int) -> np.ndarray:
+    geo = v.geometry(k)
+    st = geo["step_px"]
+    x = geo["x0_px"] + np.arange(img.shape[1]) * st
+    y = geo["y0_px"] + np.arange(img.shape[0]) * st
+    return img[np.ix_((y >= REGION_Y_PX[0]) & (y <= REGION_Y_PX[1]),
+                      (x >= REGION_X_PX[0]) & (x <= REGION_X_PX[1]))]
+
+
+def _sweep(v) -> None:
+    """Focus of the letter region over shifts -2.5 .. 2.5 (step 0.5), K = 1 and 4, and the
+    refocus time (median of 10 warm calls); saved as JSON."""
+    sys.path.insert(0, str(Path(__file__).parent))
+    from _results import save, table
+
+    shifts = np.arange(-2.5, 2.51, 0.5)
+    rows, curves, times = [], {}, {}
+    for k in (1, 4):
+        f = np.array([tenengrad(_letters(v, refocus(v, shift_px=float(s), supersample=k), k))
+                      for s in shifts])
+        curves[k] = (f / f.max()).round(4).tolist()
+        dts = []
+        for _ in range(10):
+            t0 = time.perf_counter()
+            refocus(v, shift_px=0.0, supersample=k)
+            dts.append(time.perf_counter() - t0)
+        times[k] = float(np.median(dts))
+        rows.append([k, float(shifts[int(np.argmax(f))]), round(times[k] * 1e3, 2)])
+    save("letters_refocus", title="Refocusing the real letters without optics (K = 1, 4)",
+         script="benchmarks/make_letters_figure.py",
+         tables=[table("Peak of the letter region's Tenengrad focus over shift -2.5 .. 2.5 "
+                       "(step 0.5); refocus time of one plane (median of 10 warm calls)",
+                       ["K", "peak shift_px", "ms per plane"], rows),
+                 table("Focus of the letter region (Tenengrad, relative to its peak)",
+                       ["shift_px", "K = 1", "K = 4"],
+                       [[float(s), a, b] for s, a, b in zip(shifts, curves[1], curves[4],
+                                                             strict=True)])],
+         notes=[f"{v.n_views} views (samples1d = {SAMPLES1D}) of {v.shape[1]} x "
+                f"{v.shape[0]} px; grid from the white image minus the dark frame, no "
+                "camera"])
+    print(f"focus peaks: {rows}")
 
 
 if __name__ == "__main__":
