@@ -1,6 +1,6 @@
 """The command line repeats no library default: every ``locate`` option that sets a
-:class:`LocateParams` field has the field's default, and the constants the light CLI
-modules keep (so that ``--help`` needs no heavy import) equal the library's."""
+:class:`LocateParams` field has the field's default; shared defaults and method lists
+come from :mod:`plenoptrack.defaults`."""
 
 from __future__ import annotations
 
@@ -47,13 +47,12 @@ def test_locate_options_have_the_library_defaults():
     assert checked >= 16
 
 
-def test_light_cli_constants_equal_the_library():
-    from plenoptrack.calibration.fit import METHOD_NAMES
-    from plenoptrack.cli import calibrate as cli_cal
-    from plenoptrack.lightfield.decode import DEFAULT_SAMPLES1D
+def test_method_list_and_samples_default_are_defined_once():
+    from plenoptrack.calibration.registry import METHODS
+    from plenoptrack.defaults import CALIBRATION_METHODS, DEFAULT_SAMPLES1D
 
-    assert cli_cal.DEFAULT_SAMPLES1D == DEFAULT_SAMPLES1D
-    assert cli_cal.METHOD_NAMES == METHOD_NAMES
-    assert _command("calibrate", "fit").params[0].name == "targets"
-    samples = {p.name: p.default for p in _command("locate").params}["samples1d"]
-    assert samples == DEFAULT_SAMPLES1D
+    assert set(METHODS) == set(CALIBRATION_METHODS)
+    opts = {p.name: p.default for p in _command("locate").params}
+    assert opts["samples1d"] == DEFAULT_SAMPLES1D == LocateParams().samples1d
+    fit = {p.name: p.default for p in _command("calibrate", "fit").params}
+    assert fit["samples1d"] == DEFAULT_SAMPLES1D and fit["method"] == CALIBRATION_METHODS[0]

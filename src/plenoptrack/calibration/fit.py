@@ -33,6 +33,7 @@ from plenoptrack.calibration.dlfc import DLFC
 from plenoptrack.calibration.model import LightFieldModel
 from plenoptrack.calibration.thinlens import ThinLensModel
 from plenoptrack.camera import Camera
+from plenoptrack.defaults import CALIBRATION_METHODS
 from plenoptrack.errors import PlenoptrackError
 from plenoptrack.io import read_image, read_json, read_table, write_json
 from plenoptrack.lightfield import decode, perspective_views
@@ -42,7 +43,7 @@ from plenoptrack.targets import detect_target
 
 FORMAT = "plenoptrack.calibration"
 VERSION = 1
-METHOD_NAMES = ("dlfc", "vdw", "thinlens")
+METHOD_NAMES = CALIBRATION_METHODS
 
 __all__ = ["CalibrationFile", "TargetImage", "calibrate", "diagnose", "fit_model",
            "measure_targets", "read_manifest", "reconcile_planes", "z_from_filename"]

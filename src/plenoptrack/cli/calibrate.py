@@ -14,6 +14,8 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 
 from plenoptrack.cli.common import check_output, load_inputs, progress
+from plenoptrack.defaults import CALIBRATION_METHODS as METHOD_NAMES
+from plenoptrack.defaults import DEFAULT_SAMPLES1D
 from plenoptrack.errors import PlenoptrackError
 
 if TYPE_CHECKING:  # heavy modules are imported where they are used (start-up time)
@@ -22,11 +24,6 @@ if TYPE_CHECKING:  # heavy modules are imported where they are used (start-up ti
 
     from plenoptrack.calibration.fit import CalibrationFile
 
-#: the views of a calibration (``plenoptrack.lightfield.decode.DEFAULT_SAMPLES1D``; a
-#: test checks they agree)
-DEFAULT_SAMPLES1D = 11
-#: calibration methods (``plenoptrack.calibration.fit.METHOD_NAMES``; a test checks)
-METHOD_NAMES = ("dlfc", "vdw", "thinlens")
 
 app = typer.Typer(help="Volumetric calibration (thin lens, VDW, DLFC) from dot-card images.",
                   no_args_is_help=True)

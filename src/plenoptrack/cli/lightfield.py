@@ -32,15 +32,13 @@ from typing import TYPE_CHECKING, Annotated, Any
 import typer
 
 from plenoptrack.cli.common import Inputs, check_output, load_inputs, progress
+from plenoptrack.defaults import DEFAULT_SAMPLES1D
 from plenoptrack.errors import PlenoptrackError
 
 if TYPE_CHECKING:
     from plenoptrack.calibration.fit import CalibrationFile
     from plenoptrack.lightfield import LightField, RefocusPlane
 
-# = plenoptrack.lightfield.decode.DEFAULT_SAMPLES1D (a test checks it); not imported from
-# there: that module loads numba, too slow for the start-up of every verb.
-DEFAULT_SAMPLES1D = 11
 
 MlaOpt = Annotated[Path, typer.Option("--mla", "-m", help="Microlens grid (MLA JSON file).")]
 Samples1dOpt = Annotated[int | None, typer.Option(

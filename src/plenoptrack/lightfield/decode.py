@@ -26,10 +26,10 @@ import numpy as np
 from numba import njit, prange
 
 from plenoptrack.camera import Camera
+from plenoptrack.defaults import DEFAULT_SAMPLES1D
 from plenoptrack.errors import PlenoptrackError
 from plenoptrack.mla.grid import MicrolensGrid
 
-DEFAULT_SAMPLES1D = 11
 DEFAULT_WHITE_THRESHOLD = 0.1
 
 

@@ -43,6 +43,7 @@ from scipy.spatial import cKDTree
 from plenoptrack.calibration.fit import CalibrationFile
 from plenoptrack.calibration.model import LightFieldModel
 from plenoptrack.camera import Camera, ThinLens, choose_camera
+from plenoptrack.defaults import DEFAULT_SAMPLES1D
 from plenoptrack.errors import PlenoptrackError
 from plenoptrack.lightfield import Views, decode, perspective_views
 from plenoptrack.lightfield.decode import WhiteField
@@ -124,7 +125,7 @@ class LocateParams:
     """
 
     z_lim_mm: tuple[float, float] | None = None
-    samples1d: int = 11
+    samples1d: int = DEFAULT_SAMPLES1D
     radii_mm: tuple[float, float] = (0.01, 2.0)
     focal_length_mm: float | None = None
     f_number: float | None = None
@@ -274,7 +275,7 @@ def locate(
     return locate_views(views, _model_of(calibration), params=params)
 
 
-def frame_views(raw: np.ndarray, grid: MicrolensGrid, *, samples1d: int = 11,
+def frame_views(raw: np.ndarray, grid: MicrolensGrid, *, samples1d: int = DEFAULT_SAMPLES1D,
                 camera: Camera | None = None,
                 background: np.ndarray | WhiteField | None = None,
                 dark: np.ndarray | None = None,

@@ -1,0 +1,12 @@
+"""Defaults and method lists used by more than one module, defined once.
+
+This module imports nothing, so that the command-line verbs can use these values in their
+option declarations without loading numpy or numba (``plenoptrack --help`` stays fast).
+"""
+
+#: Aperture diameter of the views in sensor pixels (Hall (2019) Table 10 ``samples1D``):
+#: views with ``du^2 + dv^2 < (samples1d / 2)^2``; 11 gives the seed's 97 views.
+DEFAULT_SAMPLES1D = 11
+
+#: Volumetric calibration methods (``calibrate fit --method``), the default first.
+CALIBRATION_METHODS = ("dlfc", "vdw", "thinlens")
