@@ -14,35 +14,13 @@ import json
 import numpy as np
 import pandas as pd
 import pytest
+from _cli import fails, ok
 
 from plenoptrack.camera import Camera
 from plenoptrack.cli import main
 from plenoptrack.io import read_image
 
 SPACING = 0.8
-
-
-def run(capsys, *args) -> tuple[int, str, str]:
-    """Run the console entry point in-process; (exit code, stdout, stderr)."""
-    with pytest.raises(SystemExit) as exc:
-        main([str(a) for a in args])
-    out = capsys.readouterr()
-    return exc.value.code, out.out, out.err
-
-
-def ok(capsys, *args) -> str:
-    code, out, err = run(capsys, *args)
-    assert code == 0, err
-    return out
-
-
-def fails(capsys, *args, match: str) -> str:
-    code, out, err = run(capsys, *args)
-    assert code == 2, (out, err)
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), err
-    assert match in lines[0], lines[0]
-    return lines[0]
 
 
 @pytest.fixture(scope="module")

@@ -20,6 +20,7 @@ import numpy as np
 import pandas as pd
 import pytest
 import tifffile
+from _cli import fails, ok
 
 from plenoptrack.cli import main
 from plenoptrack.lightfield import (
@@ -33,29 +34,6 @@ from plenoptrack.lightfield.decode import effective_offsets
 from plenoptrack.mla import MicrolensGrid
 
 Z_POINT = -10.0  # mm from the nominal focal plane
-
-
-def run(capsys, *args) -> tuple[int, str, str]:
-    """The console entry point in-process: (exit code, stdout, stderr)."""
-    with pytest.raises(SystemExit) as exc:
-        main([str(a) for a in args])
-    out = capsys.readouterr()
-    return exc.value.code, out.out, out.err
-
-
-def ok(capsys, *args) -> str:
-    code, out, err = run(capsys, *args)
-    assert code == 0, err
-    return out
-
-
-def fails(capsys, *args, match: str) -> str:
-    code, out, err = run(capsys, *args)
-    assert code == 2, (out, err)
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), err
-    assert match in lines[0], lines[0]
-    return lines[0]
 
 
 @pytest.fixture(scope="module")

@@ -17,6 +17,7 @@ from dataclasses import replace
 import numpy as np
 import pandas as pd
 import pytest
+from _cli import fails, ok, run
 
 from plenoptrack.camera import Camera, choose_camera
 from plenoptrack.cli import main
@@ -26,28 +27,6 @@ from plenoptrack.simulate import SphereField, small_camera
 from plenoptrack.simulate.experiment import score_particles, simulated_calibration
 
 SPACING = 0.8
-
-
-def run(capsys, *args) -> tuple[int, str, str]:
-    with pytest.raises(SystemExit) as exc:
-        main([str(a) for a in args])
-    out = capsys.readouterr()
-    return exc.value.code, out.out, out.err
-
-
-def ok(capsys, *args) -> str:
-    code, out, err = run(capsys, *args)
-    assert code == 0, err
-    return out
-
-
-def fails(capsys, *args, match: str) -> str:
-    code, out, err = run(capsys, *args)
-    assert code == 2, (out, err)
-    lines = err.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), err
-    assert match in lines[0], lines[0]
-    return lines[0]
 
 
 def camera_50mm(**kw) -> Camera:
