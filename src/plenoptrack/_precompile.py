@@ -206,8 +206,8 @@ class PrecompileReport:
 
     def summary(self) -> str:
         """One line: counts and time."""
-        s = (f"{len(self.compiled)} kernel signatures compiled, {len(self.loaded)} loaded "
-             f"from the cache in {self.seconds:.1f} s ({self.jobs} process"
+        s = (f"kernel signatures: {len(self.compiled)} compiled, {len(self.loaded)} loaded "
+             f"from the cache, in {self.seconds:.1f} s ({self.jobs} process"
              f"{'es' if self.jobs > 1 else ''})")
         if self.failed:
             s += f"; {len(self.failed)} failed: " + ", ".join(n for n, _ in self.failed)
