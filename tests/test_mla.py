@@ -251,6 +251,10 @@ def test_dark_and_broken_white_images_refused():
     cam, img, truth = sim("hexagonal")
     with pytest.raises(PlenoptrackError, match="white image is dark"):
         calibrate_white(img, dark=img + 1.0)
+    # a saturated (or overlapping-micro-image) white: bright, but no structure
+    with pytest.raises(PlenoptrackError, match="white image is uniform: every pixel is "
+                       "45874 counts"):
+        calibrate_white(np.full((H, W), 45874.0, np.float32))
     bad = img.copy()
     bad[10, 10] = np.nan
     with pytest.raises(PlenoptrackError, match="NaN"):

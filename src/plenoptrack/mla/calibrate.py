@@ -213,10 +213,15 @@ def _prepare(white: np.ndarray, dark: np.ndarray | None, source) -> np.ndarray:
         np.subtract(img, d, out=img)
         np.maximum(img, 0.0, out=img)
     lo, hi = float(img.min()), float(img.max())
-    if hi <= 0.0 or hi == lo:
+    after = " after dark subtraction" if dark is not None else ""
+    if hi <= 0.0:
+        raise PlenoptrackError(f"white image is dark: every pixel is {hi:g} counts{after}",
+                               source)
+    if hi == lo:
         raise PlenoptrackError(
-            f"white image is dark: every pixel is {hi:g} counts"
-            + (" after dark subtraction" if dark is not None else ""), source)
+            f"white image is uniform: every pixel is {hi:g} counts{after}, so it shows no "
+            "micro-images (saturated, or micro-images that overlap: a main-lens f-number "
+            "below the microlenses')", source)
     return img
 
 
