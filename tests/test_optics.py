@@ -324,3 +324,17 @@ def test_theory_takes_the_optics_from_the_files(chain, capsys):
     assert got["image_f_number"] == pytest.approx(75.0 / 12.5)  # l_i / D at f/4
     fails(capsys, "theory", "-c", d / "cal.json", "-m", d / "mla_f4.json", match="disagree")
     fails(capsys, "theory", "-m", d / "mla.json", match="theory needs")
+
+
+def test_fit_warns_when_camera_and_mla_file_differ(chain, capsys):
+    """The calibration keeps --camera's optics; later verbs given both files would be
+    refused, so fit says so at once."""
+    d = chain
+    code, out, err = run(capsys, "calibrate", "fit", d / "cards" / "targets.csv", "-m",
+                         d / "mla_f4.json", "--camera", d / "cam.toml", "--spacing-mm",
+                         SPACING, "-o", d / "cal_w.json", "--no-heldout", "--method",
+                         "thinlens")
+    assert code == 0, err
+    assert "warning:" in err and "[main_lens] f_number" in err and "need --camera" in err
+    cal = json.loads((d / "cal_w.json").read_text())
+    assert cal["camera"]["main_lens"]["f_number"] == 2.8
