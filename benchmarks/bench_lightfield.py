@@ -133,11 +133,35 @@ def main() -> None:
           f"(load average now {Path('/proc/loadavg').read_text().split()[0]})")
     t_fs, _ = best(lambda: focal_stack(views, z_mm=np.linspace(-10, 10, 10)), 1)
     print(f"focal stack of 10 planes           {t_fs:6.3f} s")
+    refocus(views, shift_px=0.5, supersample=2)  # warm-up of the supersampled shape
+    t_px, _ = best(lambda: refocus(views, shift_px=0.5), args.repeat)
+    t_k2, img2 = best(lambda: refocus(views, shift_px=0.5, supersample=2), args.repeat)
+    print(f"refocus by shift (pixel units)     {t_px:6.3f} s")
+    print(f"refocus by shift, supersample 2 ({img2.shape[1]}x{img2.shape[0]}) {t_k2:6.3f} s")
     white = np.full(grid.image_shape, 40000, dtype=np.uint16)
     t_w, _ = best(lambda: decode(raw16, grid, white=white), args.repeat)
     print(f"decode with white normalisation    {t_w:6.3f} s")
     print(f"peak RSS of this timing process     {peak_rss_mb():6.0f} MB (holds several "
           "copies for best-of-n timing)")
+    sys.path.insert(0, str(Path(__file__).parent))
+    from _results import save, table
+
+    rows = [["decode, 97 views (uint16 frame)", t_dec16],
+            ["hex -> square resampling weights (once per grid)", t_rs],
+            ["apply weights -> all views", t_app],
+            ["decode + all views (weights included)", total],
+            ["refocus one plane, thin lens alpha", t_ref],
+            ["refocus one plane, pixel shift", t_px],
+            ["refocus one plane, pixel shift, supersample 2", t_k2],
+            ["focal stack, 10 planes", t_fs],
+            ["decode with white normalisation", t_w]]
+    save("lightfield", title="Decoding, views and refocusing of a 6600 x 4400 frame",
+         script="benchmarks/bench_lightfield.py",
+         tables=[table(f"Seed rig, {grid.n_lenses} hexagonal lenses, 97 views of "
+                       f"{views.shape[1]} x {views.shape[0]} px; best of {args.repeat}",
+                       ["step", "seconds"], [[r[0], round(r[1], 3)] for r in rows])],
+         notes=[f"peak RSS of the timing process {peak_rss_mb():.0f} MB (several copies "
+                "held for best-of-n timing); a fresh-process pipeline is printed below"])
     import tifffile
 
     with tempfile.TemporaryDirectory() as d:
