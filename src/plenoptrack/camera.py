@@ -3,12 +3,12 @@
 Conventions (see ``docs/conventions.md``):
 
 * lengths in millimetres, angles in degrees in files and radians in code;
-* magnification ``M`` is negative (the main lens inverts the image), as in the seed;
+* magnification ``M`` is negative (the main lens inverts the image), as in Hall (2019);
 * ``z`` is the object depth relative to the nominal focal plane, positive away from
   the camera;
 * object-space lateral coordinates ``(x, y)`` are *image aligned*: ``x`` grows with
   sensor column and ``y`` with sensor row (the inversion by the main lens is folded
-  into the frame), which is the frame of seed Eq. 5;
+  into the frame), which is the frame of Hall (2019) Eq. 5;
 * light-field coordinates ``(u, v)`` are positions on the main-lens aperture plane and
   ``(s, t)`` positions on the microlens plane, both in mm in the physical camera frame
   whose axes are parallel to the sensor columns (``u``, ``s``) and rows (``v``, ``t``),
@@ -312,7 +312,14 @@ class Camera:
         return (li + self.need("microlens_array", "focal_length_mm")) / li
 
     def resolution(self) -> Resolution:
-        """Resolution theory of seed Eqs. 10-13 for this rig."""
+        """Resolution theory of Hall (2019) Eqs. 10-13 for this rig (:func:`resolution`).
+
+        References
+        ----------
+        .. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
+           from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
+           University, 2019.
+        """
         return resolution(
             focal_length_mm=self.need("main_lens", "focal_length_mm"),
             magnification=self.need("main_lens", "magnification"),
@@ -374,7 +381,7 @@ def choose_camera(
 
 @dataclass(frozen=True)
 class ThinLens:
-    """Thin-lens relations of the main lens (seed Eq. 5 and Appendix A).
+    """Thin-lens relations of the main lens (Hall (2019) Eq. 5 and Appendix A).
 
     Parameters
     ----------
@@ -382,6 +389,12 @@ class ThinLens:
         Focal length, mm.
     M : float
         Nominal magnification (negative).
+
+    References
+    ----------
+    .. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
+       from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
+       University, 2019.
     """
 
     f: float
@@ -418,18 +431,38 @@ class ThinLens:
         return self.image_distance(self.l_o + np.asarray(z, dtype=float)) / self.l_i
 
     def z_from_alpha(self, alpha: np.ndarray | float) -> np.ndarray | float:
-        """Depth ``z = f [1/M + 1/(alpha (1 - M) - 1)]`` (seed Eq. 31), mm."""
+        """Depth ``z = f [1/M + 1/(alpha (1 - M) - 1)]`` (Hall (2019) Eq. 31), mm.
+
+        References
+        ----------
+        .. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
+           from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
+           University, 2019.
+        """
         a = np.asarray(alpha, dtype=float)
         return self.f * (1.0 / self.M + 1.0 / (a * (1.0 - self.M) - 1.0))
 
     def effective_magnification(self, alpha: np.ndarray | float) -> np.ndarray | float:
-        """``M_e = -(alpha (1 - M) - 1)`` (seed Eq. 35)."""
+        """``M_e = -(alpha (1 - M) - 1)`` (Hall (2019) Eq. 35).
+
+        References
+        ----------
+        .. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
+           from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
+           University, 2019.
+        """
         return -(np.asarray(alpha, dtype=float) * (1.0 - self.M) - 1.0)
 
     def lightfield_to_object(self, u, v, s, t, alpha):
-        """Seed Eq. 5: ray ``(u, v, s, t)`` refocused at ``alpha`` -> ``(x, y, z)``, mm.
+        """Hall (2019) Eq. 5: ray ``(u, v, s, t)`` refocused at ``alpha`` -> ``(x, y, z)``, mm.
 
         ``x, y`` are image-aligned object coordinates (see module docstring).
+
+        References
+        ----------
+        .. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
+           from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
+           University, 2019.
         """
         u, v, s, t, a = (np.asarray(q, dtype=float) for q in (u, v, s, t, alpha))
         den = a * (1.0 - self.M) - 1.0
@@ -437,7 +470,14 @@ class ThinLens:
 
     def object_to_lightfield(self, x, y, z, u, v):
         """Inverse of Eq. 5: microlens-plane point ``(s, t)`` of the ray from ``(x, y, z)``
-        through aperture point ``(u, v)``, mm. Returns ``(s, t)``."""
+        through aperture point ``(u, v)``, mm. Returns ``(s, t)``.
+
+        References
+        ----------
+        .. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
+           from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
+           University, 2019.
+        """
         x, y, z, u, v = (np.asarray(q, dtype=float) for q in (x, y, z, u, v))
         a = self.alpha_from_z(z)
         den = a * (1.0 - self.M) - 1.0
@@ -447,7 +487,14 @@ class ThinLens:
 
 @dataclass(frozen=True)
 class Resolution:
-    """Theoretical performance of a plenoptic rig (seed Eqs. 10-13), all in mm."""
+    """Theoretical performance of a plenoptic rig (Hall (2019) Eqs. 10-13), all in mm.
+
+    References
+    ----------
+    .. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
+       from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
+       University, 2019.
+    """
 
     dz_mm: float  #: depth resolution, Eq. 10
     dx_mm: float  #: in-plane resolution (microlens pitch in object space), Eq. 11
@@ -474,7 +521,7 @@ def resolution(
     pixel_pitch_mm: float,
     f_number: float | None = None,
 ) -> Resolution:
-    """Depth resolution, in-plane resolution and depth of field of seed Eqs. 10-13.
+    """Depth resolution, in-plane resolution and depth of field of Hall (2019) Eqs. 10-13.
 
     Parameters
     ----------
@@ -504,6 +551,12 @@ def resolution(
         z_N = D l_o / (D + dx) - l_o,  z_F = D l_o / (D - dx) - l_o,  DOF = z_F - z_N
 
     ``z_F`` is infinite when ``D <= dx``.
+
+    References
+    ----------
+    .. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
+       from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
+       University, 2019.
     """
     f, M = float(focal_length_mm), float(magnification)
     p_mu, f_mu, p_p = float(microlens_pitch_mm), float(microlens_focal_length_mm), float(

@@ -5,7 +5,7 @@ option declarations without loading numpy or numba (``plenoptrack --help`` stays
 """
 
 #: Aperture diameter of the views in sensor pixels (Hall (2019) Table 10 ``samples1D``):
-#: views with ``du^2 + dv^2 < (samples1d / 2)^2``; 11 gives the seed's 97 views.
+#: views with ``du^2 + dv^2 < (samples1d / 2)^2``; 11 gives the 97 views of Hall (2019).
 DEFAULT_SAMPLES1D = 11
 
 #: Volumetric calibration methods (``calibrate fit --method``), the default first.

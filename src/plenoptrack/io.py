@@ -121,8 +121,8 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
 def read_mean_image(paths: list[str | os.PathLike] | tuple) -> np.ndarray:
     """Read several exposures of one scene (e.g. white images) and average them.
 
-    Averaging ``n`` white images lowers their photon noise by ``sqrt(n)`` (the seed's
-    ``avgcal.tif`` was such an average).
+    Averaging ``n`` white images lowers their photon noise by ``sqrt(n)`` (the
+    ``avgcal.tif`` of Hall (2019) was such an average).
 
     Parameters
     ----------

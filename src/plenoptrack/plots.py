@@ -1,4 +1,4 @@
-"""Plots of located particles (seed Figs. 42 and 95).
+"""Plots of located particles (Hall (2019) Figs. 42 and 95).
 
 :func:`plot_particles` writes two PNG files into a folder:
 
@@ -30,7 +30,7 @@ from plenoptrack.lightfield.views import Views
 
 __all__ = ["plot_particles"]
 
-CMAP = "coolwarm"  # blue near the camera (small z), red far, as seed Fig. 95
+CMAP = "coolwarm"  # blue near the camera (small z), red far, as Hall (2019) Fig. 95
 
 
 def _default_model(views: Views) -> LightFieldModel:
@@ -179,7 +179,7 @@ def _scatter_3d(path: Path, t: pd.DataFrame) -> None:
 
 def plot_particles(out_dir: str | os.PathLike, views: Views, particles: pd.DataFrame, *,
                    model: LightFieldModel | None = None) -> list[Path]:
-    """Write ``centre_view.png`` and ``particles_3d.png`` (seed Figs. 42 and 95).
+    """Write ``centre_view.png`` and ``particles_3d.png`` (Hall (2019) Figs. 42 and 95).
 
     Parameters
     ----------

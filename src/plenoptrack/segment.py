@@ -1,9 +1,9 @@
-"""Particle images in perspective views (seed Chapter V.B.i, Appendix C Table 12).
+"""Particle images in perspective views (Hall (2019) Chapter V.B.i, Appendix C Table 12).
 
 :func:`find_particle_images` finds, in every perspective view, the connected regions of a
 thresholded image that are particle images, and returns their light-field coordinates
-``(u, v, s_m, t_m)`` with their size and shape. Per view, as the seed's
-``findParticleImages.m``:
+``(u, v, s_m, t_m)`` with their size and shape. Per view, as ``findParticleImages.m`` of
+Hall (2019):
 
 1. subtract an averaging (box) filter of ``threshold_window_px`` from the view (NaN-aware:
    pixels outside the microlens array are left out of every window mean);
@@ -12,7 +12,7 @@ thresholded image that are particle images, and returns their light-field coordi
 4. reject regions whose equivalent radius (from the area) or eccentricity is outside the
    limits, and regions touching the view border or the NaN area (partial images).
 
-Additions to the seed, each measured on the simulator (``tests/test_segment.py``):
+Additions to Hall (2019), each measured on the simulator (``tests/test_segment.py``):
 
 * The polarity (dark particles on a bright background, as backlit, or bright on dark) is
   detected once for all views from the skewness of the flattened intensities.
@@ -24,7 +24,7 @@ Additions to the seed, each measured on the simulator (``tests/test_segment.py``
   ring of background pixels around it (the noise of the outer views grows towards the
   aperture edge, where the white image is dim, and made noise blobs there).
 * Regions smaller than ``min_area_px`` (no meaningful shape) are dropped.
-* Centroid estimators: ``"binary"`` (the seed: mean of the region's pixel coordinates) and
+* Centroid estimators: ``"binary"`` (Hall (2019): mean of the region's pixel coordinates) and
   ``"weighted"`` (the default, the more accurate): the centroid of the background-
   subtracted signal (relative to the view's background level, clipped at zero) over the
   region grown by ``grow_px`` pixels (pixels as near another region are left out), so the
@@ -619,7 +619,7 @@ def flatten_views(images: np.ndarray, window_px: int) -> np.ndarray:
     images : ndarray, shape (n_views, rows, cols) or (rows, cols)
         View images ``[view, row, col]``; NaN marks pixels outside the microlens array.
     window_px : int
-        Side of the square averaging window, view px (the seed's ``thresholdWindow``).
+        Side of the square averaging window, view px (``thresholdWindow`` of Hall (2019)).
 
     Returns
     -------
@@ -794,8 +794,15 @@ def _split_merged(lab: np.ndarray, n: int, props: dict, sig: np.ndarray,
 
 
 def find_particle_images(views, **kwargs) -> pd.DataFrame:
-    """Particle images in every perspective view (seed Table 12): the ``images`` table of
-    :func:`segment_views` (same parameters, documented there)."""
+    """Particle images in every perspective view (Hall (2019) Table 12): the ``images``
+    table of :func:`segment_views` (same parameters, documented there).
+
+    References
+    ----------
+    .. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
+       from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
+       University, 2019.
+    """
     return segment_views(views, **kwargs).images
 
 
@@ -813,7 +820,7 @@ def segment_views(
     min_snr: float = 10.0,
     split_merged: bool = False,
 ) -> Segmentation:
-    """Particle images in every perspective view (seed Table 12), with the label stack
+    """Particle images in every perspective view (Hall (2019) Table 12), with the label stack
     they were measured from.
 
     Parameters
@@ -822,13 +829,13 @@ def segment_views(
         Perspective views ``images[view, row, col]`` (NaN outside the microlens array)
         with their aperture coordinates ``uv_mm`` and the view-pixel -> ``(s, t)`` mapping.
     threshold_window_px : int
-        Side of the averaging window subtracted before thresholding, view px (seed
+        Side of the averaging window subtracted before thresholding, view px (Hall (2019)
         ``thresholdWindow``, default 100).
     radii_mm : (float, float)
-        Accepted equivalent radius ``sqrt(area / pi)`` of a region, object-space mm (seed
-        ``radii``, default 0.01-2 mm).
+        Accepted equivalent radius ``sqrt(area / pi)`` of a region, object-space mm
+        (Hall (2019) ``radii``, default 0.01-2 mm).
     eccentricity : (float, float)
-        Accepted eccentricity range (seed default 0-0.8).
+        Accepted eccentricity range (default of Hall (2019): 0-0.8).
     mm_per_px : float, optional
         Object-space size of a view pixel, mm. Default: ``views.step_mm / |M|`` (the
         nominal magnification of the views' camera, exact at ``z = 0``).
@@ -840,7 +847,7 @@ def segment_views(
         Which centroid gives ``row, col, s_mm, t_mm`` (the binarised one is always in the
         table as ``row_binary, col_binary``). ``"weighted"`` (default, the more accurate
         on the simulator): signal-weighted over the region grown by ``grow_px``;
-        ``"binary"``: the seed's region centroid.
+        ``"binary"``: the region centroid of Hall (2019).
     grow_px : int
         Growth of each region for the weighted centroid, px (default 1).
     min_area_px : int
@@ -853,8 +860,8 @@ def segment_views(
 
     split_merged : bool
         Split regions that are two or more touching particle images into one region per
-        particle before the radius / eccentricity limits (default False: the seed's
-        behaviour). Only regions whose shape is far from a disc (normalised polar
+        particle before the radius / eccentricity limits (default False: the behaviour
+        of Hall (2019)). Only regions whose shape is far from a disc (normalised polar
         moment of inertia > 1.15) are examined; they are cut along the necks of their
         distance transform (h-maxima watershed, h = 1 px) and each piece gets its own
         centroid, size and shape. Measured (``benchmarks/bench_locate.py``, 3 seeds):
@@ -882,6 +889,12 @@ def segment_views(
     ------
     PlenoptrackError
         For bad parameters or view images that are not a 3-D stack.
+
+    References
+    ----------
+    .. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
+       from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
+       University, 2019.
     """
     imgs = np.asarray(views.images)
     if imgs.ndim != 3:

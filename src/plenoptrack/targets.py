@@ -1,16 +1,16 @@
 """Dot-card calibration targets: dot centroids, grid indices, per-view detection.
 
-The calibration target is a square grid of dots (seed Appendix B.A; dark dots on white
-paper or bright dots on black). For the direct light-field calibration (seed Chapter III.B,
-Appendix B.B) every dot must be located, in ``(s, t)`` (mm, microlens plane), in each
-perspective view, and every detection must carry the grid node ``(i, j)`` of its dot so
-that the known target position ``(X, Y, Z) = (i * spacing, j * spacing, z)`` can be
-attached. The seed asks the user to click a centre and four corner dots; here the grid is
-found automatically:
+The calibration target is a square grid of dots (Hall (2019) Appendix B.A; dark dots on
+white paper or bright dots on black). For the direct light-field calibration (Hall (2019)
+Chapter III.B, Appendix B.B) every dot must be located, in ``(s, t)`` (mm, microlens
+plane), in each perspective view, and every detection must carry the grid node ``(i, j)``
+of its dot so that the known target position ``(X, Y, Z) = (i * spacing, j * spacing, z)``
+can be attached. Hall (2019) asks the user to click a centre and four corner dots; here
+the grid is found automatically:
 
 * :func:`find_dots` -- background flattening, polarity detection, Otsu threshold,
   connected regions, rejection of partial dots (image border, outside the microlens
-  array), sub-pixel centroids (binarised, as the seed, or intensity-weighted).
+  array), sub-pixel centroids (binarised, as in Hall (2019), or intensity-weighted).
 * :func:`associate_grid` -- lattice vectors from nearest-neighbour statistics, origin dot
   nearest the image centre, indices grown outwards with local lattice predictions (works
   on distorted / perspective-foreshortened grids, missing dots, grids cut by the edges).
@@ -102,8 +102,8 @@ def find_dots(
         (default): decided from the image (the dots are the minority tail of the
         flattened intensity distribution: negative skew means dark dots).
     method : {"weighted", "binary"}
-        ``"binary"``: centroid of the thresholded region (the seed's region-finding
-        approach). ``"weighted"`` (default, more accurate on the simulator, see
+        ``"binary"``: centroid of the thresholded region (the region-finding approach of
+        Hall (2019)). ``"weighted"`` (default, more accurate on the simulator, see
         ``tests/test_targets.py``): centroid weighted by the local contrast (flattened
         intensity relative to the card level, clipped at zero) over the region dilated
         by ``grow_px`` pixels.

@@ -1,9 +1,9 @@
-"""Direct Light Field Calibration (seed Chapter III.B.iii, Eqs. 7-9) and triangulation.
+"""Direct Light Field Calibration (Hall (2019) Chapter III.B.iii, Eqs. 7-9), triangulation.
 
 The DLFC maps an object point and an aperture position straight to the microlens plane,
 ``(s, t) = P(X, Y, Z, u, v)``, with one polynomial (order 3: 56 terms) fitted by least
 squares to dot-card observations. Object -> light field is a polynomial evaluation;
-light field -> object is a non-linear least-squares problem per point (seed Table 14):
+light field -> object is a non-linear least-squares problem per point (Hall (2019) Table 14):
 find ``(X, Y, Z)`` minimising ``sum_views |P(X, Y, Z, u, v) - (s_m, t_m)|^2``, solved
 with Levenberg-Marquardt and the analytic Jacobian, rejecting the worst view while its
 discrepancy is too large.
@@ -26,7 +26,10 @@ from plenoptrack.errors import PlenoptrackError
 
 @dataclass
 class DLFC(PolynomialModel, LightFieldModel):
-    """``(s, t) = P(X, Y, Z, u, v)`` (seed Eq. 7), a :class:`Polynomial` with 5 inputs.
+    """``(s, t) = P(X, Y, Z, u, v)`` (Hall (2019) Eq. 7), a :class:`Polynomial` with 5 inputs.
+
+    Eq. 9 is this polynomial at order 3 (56 terms); refocusing through it (Eq. 8) is
+    :class:`~plenoptrack.calibration.sampler.CalibratedSampler`.
 
     Attributes
     ----------
@@ -34,6 +37,12 @@ class DLFC(PolynomialModel, LightFieldModel):
         5 inputs ``(X, Y, Z, u, v)`` mm -> 2 outputs ``(s, t)`` mm.
     volume : (3, 2) ndarray
         Calibrated X, Y, Z ranges, mm (triangulation starts inside it).
+
+    References
+    ----------
+    .. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
+       from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
+       University, 2019.
     """
 
     method: ClassVar[str] = "dlfc"
@@ -49,7 +58,7 @@ class DLFC(PolynomialModel, LightFieldModel):
         xyz : (N, 3) known dot positions, mm (target frame).
         uv : (N, 2) aperture coordinates of the view each observation comes from, mm.
         st : (N, 2) measured microlens-plane positions, mm.
-        order : int, 1-4 (the seed uses 3).
+        order : int, 1-4 (Hall (2019) uses 3).
 
         Raises
         ------

@@ -1,4 +1,4 @@
-"""From dot-card images to a saved volumetric calibration (seed Chapter III, Appendix B).
+"""From dot-card images to a saved volumetric calibration (Hall (2019) Chapter III, App. B).
 
 The pipeline, one function per step:
 
@@ -12,7 +12,7 @@ The pipeline, one function per step:
    re-fit that drops gross mis-detections.
 4. :func:`diagnose` -- ``(s, t)`` residuals by target depth and by view radius, and
    leave-one-plane-out errors (each interior plane triangulated by a model fitted without
-   it: the seed's held-out check of Chapter III.C).
+   it: the held-out check of Hall (2019) Chapter III.C).
 5. :class:`CalibrationFile` -- the versioned JSON a calibration is saved as; loading
    validates it and refuses another microlens grid.
 """
@@ -76,7 +76,7 @@ def read_manifest(path: str | Path) -> list[TargetImage]:
     ``z_mm`` may be empty or absent when every file name carries the depth
     (``..._z+05.00mm.tif``); a ``dots`` entry names a CSV/Parquet table with columns
     ``i, j, X_mm, Y_mm, Z_mm`` giving the known position of every dot of a non-planar
-    target (the seed's globe); its ``Z_mm`` then replaces the card depth.
+    target (the globe of Hall (2019)); its ``Z_mm`` then replaces the card depth.
     """
     path = Path(path)
     table = read_table(path)
@@ -363,7 +363,7 @@ def noise_table(model: LightFieldModel, xyz: np.ndarray, uv: np.ndarray,
 
 @dataclass
 class Diagnostics:
-    """What the fit left behind (seed Figs. 67-72 and Chapter III.C).
+    """What the fit left behind (Hall (2019) Figs. 67-72 and Chapter III.C).
 
     Attributes
     ----------
@@ -510,7 +510,7 @@ def select_order(obs: pd.DataFrame, method: str, *, camera: Camera | None = None
     left out and triangulated; the score is the 3-D RMS error in units of the rig's
     resolution, ``sqrt(mean((dx^2 + dy^2) / dx_r^2 + dz^2 / dz_r^2))`` when the camera
     gives ``dx_r, dz_r`` (else mm). Orders that the planes cannot support (n_planes - 1
-    <= order + 1) are skipped; the seed's 3 wins ties. Radial lens distortion puts
+    <= order + 1) are skipped; the 3 of Hall (2019) wins ties. Radial lens distortion puts
     degree-4 terms (``X^2 Z u``) into the light field that the cubic cannot represent; on
     distorted rigs order 4 roughly halves the depth error (``tests/test_calibration.py``).
     """
@@ -704,7 +704,7 @@ def calibrate(
 ) -> tuple[CalibrationFile, Diagnostics, pd.DataFrame]:
     """The whole calibration: measure targets, fit, diagnose.
 
-    ``order``: polynomial order of DLFC/VDW (1-4), or ``"auto"`` (default): the seed's 3,
+    ``order``: polynomial order of DLFC/VDW (1-4), or ``"auto"`` (default): 3 as in Hall (2019),
     or 4 when it is measurably better on held-out planes (:func:`select_order`; DLFC only,
     and only with at least 7 planes; VDW uses 3).
 

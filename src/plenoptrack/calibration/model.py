@@ -3,7 +3,7 @@
 Every calibration method (thin lens, Volumetric Dewarping, DLFC) is a
 :class:`LightFieldModel`: it maps an object point seen through an aperture point to the
 microlens plane, ``(s, t) = project((X, Y, Z), (u, v))``, and everything else --
-light field -> object (triangulation with outlier rejection, seed Table 14), covariance,
+light field -> object (triangulation with outlier rejection, Hall (2019) Table 14), covariance,
 saving and loading -- is done once, here, on top of ``project`` and its Jacobian.
 
 Coordinates: ``X, Y, Z`` mm in the target (world) frame of DESIGN.md (X with image
@@ -261,7 +261,7 @@ class LightFieldModel(ABC):
         min_views: int = 3,
         weighted: bool = True,
     ) -> BatchTriangulation:
-        """Triangulate ``P`` points at once (seed Table 14).
+        """Triangulate ``P`` points at once (Hall (2019) Table 14).
 
         Parameters
         ----------
@@ -274,7 +274,7 @@ class LightFieldModel(ABC):
         x0 : (P, 3), optional
             Starting points; default :meth:`initial_guess`.
         reject : bool
-            Seed Table 14: while the largest discrepancy of a point exceeds
+            Hall (2019) Table 14: while the largest discrepancy of a point exceeds
             ``max(k_sigma * sigma, floor_mm)`` -- ``sigma`` a robust per-coordinate scale
             of its discrepancies, ``1.4826 median |s_c - s_m|`` -- drop that observation and
             solve again, keeping at least ``min_views``. The limit is deliberately wide
@@ -295,6 +295,12 @@ class LightFieldModel(ABC):
         BatchTriangulation
             Residuals and ``rms`` are unweighted, mm; the covariance accounts for the
             weights.
+
+        References
+        ----------
+        .. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
+           from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
+           University, 2019.
         """
         uv = np.asarray(uv, dtype=float)
         st = np.asarray(st, dtype=float)

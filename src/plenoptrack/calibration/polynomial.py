@@ -1,7 +1,7 @@
 """Multivariate polynomials on normalised coordinates: the algebra behind VDW and DLFC.
 
 A :class:`Polynomial` maps ``n_in`` input coordinates to ``n_out`` outputs with every
-monomial of total degree ``<= order`` (seed Eq. 9 is the 5-input, order-3 case: 56
+monomial of total degree ``<= order`` (Hall (2019) Eq. 9 is the 5-input, order-3 case: 56
 terms; Eq. 6 the 3-input order-3 case: 20 terms). Inputs are normalised to about
 [-1, 1] (centre and half-range of the training data) before the monomials are formed,
 which keeps the least-squares system well conditioned; the condition number of the
@@ -24,7 +24,7 @@ def check_planes(z_mm: np.ndarray, order: int, what: str) -> None:
     """Refuse a fit whose target depths cannot determine an order-``order`` polynomial in Z.
 
     With exactly ``order + 1`` distinct depths the polynomial passes through every plane
-    and the least-squares fit is not over-determined in Z (seed Appendix B).
+    and the least-squares fit is not over-determined in Z (Hall (2019) Appendix B).
     """
     if not 1 <= order <= 4:
         raise PlenoptrackError(f"{what} order must be 1-4, got {order}")

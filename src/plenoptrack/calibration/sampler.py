@@ -25,11 +25,19 @@ __all__ = ["CalibratedSampler"]
 class CalibratedSampler:
     """Ray sampler for refocusing at target-frame depth ``z_mm`` through ``model``.
 
+    Hall (2019) Eq. 8, with ``model.project`` in place of the DLFC polynomial.
+
     Attributes
     ----------
     model : LightFieldModel
     z_mm : float
         Depth of the refocus plane, target frame, mm.
+
+    References
+    ----------
+    .. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
+       from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
+       University, 2019.
     """
 
     model: LightFieldModel

@@ -1,7 +1,7 @@
-"""Thin-lens calibration (seed Eq. 5): the nominal optics, with the target's pose fitted.
+"""Thin-lens calibration (Hall (2019) Eq. 5): the nominal optics, the target's pose fitted.
 
 The thin-lens model uses only what the camera file says -- main-lens focal length and
-magnification -- to map an object point to the light field (seed Eq. 5, inverted by
+magnification -- to map an object point to the light field (Hall (2019) Eq. 5, inverted by
 :meth:`plenoptrack.camera.ThinLens.object_to_lightfield`). Eq. 5 works in the camera's
 image-aligned frame with ``z`` from the nominal focal plane, while the calibration targets
 define the world frame (DESIGN.md: origin dot, lattice axes, manifest Z). To compare like
@@ -9,7 +9,7 @@ with like, the rigid pose of the target frame in the camera frame (3 rotation an
 translations) is fitted to the dot observations; nothing else is. Its remaining errors are
 therefore those of the optics model itself: lens distortion, a wrong nominal
 magnification or focal length -- what the volumetric calibrations (VDW, DLFC) exist to
-remove (seed Chapter III.A).
+remove (Hall (2019) Chapter III.A).
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ __all__ = ["ThinLensModel"]
 
 @dataclass
 class ThinLensModel(LightFieldModel):
-    """Seed Eq. 5 with a fitted target pose.
+    """Hall (2019) Eq. 5 with a fitted target pose.
 
     Attributes
     ----------
@@ -41,6 +41,12 @@ class ThinLensModel(LightFieldModel):
         Camera-frame position (x, y, z from the nominal focal plane) of the target origin.
     volume : (3, 2) ndarray
         Calibrated X, Y, Z ranges (target frame), mm.
+
+    References
+    ----------
+    .. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
+       from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
+       University, 2019.
     """
 
     method: ClassVar[str] = "thinlens"

@@ -1,12 +1,13 @@
-"""Volumetric Dewarping (seed Chapter III.B.ii, Eq. 6): a thin-lens volume, dewarped.
+"""Volumetric Dewarping (Hall (2019) Chapter III.B.ii, Eq. 6): a thin-lens volume, dewarped.
 
-VDW measures every calibration dot in the thin-lens object space of seed Eq. 5 -- from a
-focal stack, as the seed did -- and fits one third-order polynomial (20 terms, Eq. 6) from
-those thin-lens coordinates ``(x, y, z)`` to the known target coordinates ``(X, Y, Z)``::
+VDW measures every calibration dot in the thin-lens object space of Hall (2019) Eq. 5 --
+from a focal stack, as Hall (2019) did -- and fits one third-order polynomial (20 terms,
+Eq. 6) from those thin-lens coordinates ``(x, y, z)`` to the known target coordinates
+``(X, Y, Z)``::
 
-    (X, Y, Z) = P(x, y, z)                                            (seed Eq. 6)
+    (X, Y, Z) = P(x, y, z)                                     (Hall (2019) Eq. 6)
 
-* :func:`measure_stack_dots` -- the seed's VDW input: each dot of one target image is
+* :func:`measure_stack_dots` -- the VDW input of Hall (2019): each dot of one target image is
   located in thin-lens object coordinates from a focal stack (best-focus refocus plane by
   a focus metric with sub-plane interpolation; in-plane centroid at that plane; Eq. 5).
 * :class:`VDW` -- the calibration as a :class:`~plenoptrack.calibration.model.LightFieldModel`:
@@ -41,7 +42,7 @@ Metric = Literal["tenengrad", "variance", "laplacian"]
 #: the squared mean intensity of the window so that illumination cancels).
 METRICS = ("tenengrad", "variance", "laplacian")
 
-#: Default half range of the focal stack, in depth resolutions (seed Eq. 10).
+#: Default half range of the focal stack, in depth resolutions (Hall (2019) Eq. 10).
 DEFAULT_HALF_RANGE_DZ = 4.0
 #: Default window side, in dot spacings (view pixels), see :func:`measure_stack_dots`.
 DEFAULT_WINDOW_SPACINGS = 1.0
@@ -111,15 +112,15 @@ def measure_stack_dots(
 ) -> pd.DataFrame:
     """Locate the dots of one target image in thin-lens object space from a focal stack.
 
-    The seed's VDW measurement (Chapter III.B.ii): the views are refocused (thin lens,
-    seed Eq. 3) at ``n_planes`` planes evenly spaced in ``alpha`` between the depths
+    The VDW measurement of Hall (2019) (Chapter III.B.ii): the views are refocused (thin
+    lens, Eq. 3) at ``n_planes`` planes evenly spaced in ``alpha`` between the depths
     ``z_guess_mm -+ half_range_mm``. Each dot is followed through the stack -- its chief
     ray crosses the refocus plane ``alpha`` at ``(s', t') = alpha (s, t)``, ``(s, t)`` its
     centre-view position -- and a focus metric is taken on a square window of
     ``window_px`` view pixels around it. The best-focus ``alpha`` is the vertex of a
     parabola fitted to the log metric on the five planes around its maximum; the dot's
     ``(s', t')`` is its contrast-weighted centroid in the refocused images on either side
-    of that ``alpha`` (interpolated, in units of ``s'/alpha``), and seed Eq. 5 at
+    of that ``alpha`` (interpolated, in units of ``s'/alpha``), and Eq. 5 at
     ``u = v = 0`` gives ``x = s' / (alpha (1 - M) - 1)``, ``y`` likewise, and
     ``z = f [1/M + 1/(alpha (1 - M) - 1)]``.
 
@@ -136,8 +137,8 @@ def measure_stack_dots(
     z_guess_mm : float
         Expected thin-lens depth of the card, mm from the nominal focal plane.
     half_range_mm : float, optional
-        Half depth range of the stack, mm (default 4 depth resolutions, seed Eq. 10:
-        10.7 mm on the seed rig).
+        Half depth range of the stack, mm (default 4 depth resolutions, Hall (2019)
+        Eq. 10: 10.7 mm on the rig of Hall (2019)).
     n_planes : int
         Number of refocus planes (>= 5; default 13: 0.67 depth resolutions apart with the
         default range).
@@ -146,7 +147,7 @@ def measure_stack_dots(
         spacing, from the centre-view dots).
     metric : {"tenengrad", "variance", "laplacian"}
         Focus metric over the window, each divided by the squared mean intensity:
-        mean squared Sobel gradient (Tenengrad, the seed's edge-sharpness measure;
+        mean squared Sobel gradient (Tenengrad, the edge-sharpness measure of Hall (2019);
         default, the most accurate on the simulator, see ``tests/test_vdw.py``), the
         intensity variance, or the mean squared Laplacian.
     dark : bool, optional
@@ -171,6 +172,12 @@ def measure_stack_dots(
     ------
     PlenoptrackError
         Missing columns, no dots, bad ranges or an unknown metric.
+
+    References
+    ----------
+    .. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
+       from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
+       University, 2019.
     """
     if metric not in METRICS:
         raise PlenoptrackError(f"focus metric must be one of {METRICS}, got {metric!r}")
@@ -377,7 +384,7 @@ def _evaluate(poly: Polynomial, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 @dataclass
 class VDW(PolynomialModel, LightFieldModel):
-    """Volumetric Dewarping: ``(X, Y, Z) = P(x, y, z)`` (seed Eq. 6) on top of seed Eq. 5.
+    """Volumetric Dewarping: ``(X, Y, Z) = P(x, y, z)`` (Hall (2019) Eq. 6) on top of Eq. 5.
 
     ``P`` maps thin-lens object coordinates ``(x, y, z)`` (mm, image-aligned camera frame,
     ``z`` from the nominal focal plane) to target coordinates ``(X, Y, Z)`` (mm). A ray
@@ -392,6 +399,12 @@ class VDW(PolynomialModel, LightFieldModel):
         3 inputs ``(x, y, z)`` -> 3 outputs ``(X, Y, Z)`` (order 3: 20 terms).
     volume : (3, 2) ndarray
         Calibrated X, Y, Z ranges (target frame), mm.
+
+    References
+    ----------
+    .. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
+       from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
+       University, 2019.
     """
 
     method: ClassVar[str] = "vdw"
@@ -427,14 +440,14 @@ class VDW(PolynomialModel, LightFieldModel):
             Their known target coordinates ``(X, Y, Z)``, mm (``Z`` = manifest depth).
         focal_length_mm, magnification : float
             Nominal optics (camera ``[main_lens]``), the ones ``thin_xyz`` was made with.
-        order : int, 1-4 (the seed uses 3).
+        order : int, 1-4 (Hall (2019) uses 3).
 
         Raises
         ------
         PlenoptrackError
             Mismatched or non-finite input, too few distinct target depths for the order
             (an order-n polynomial in Z needs more than n + 1 planes for an
-            over-determined fit, seed Appendix B), or a rank-deficient system.
+            over-determined fit, Hall (2019) Appendix B), or a rank-deficient system.
         """
         thin = np.asarray(thin_xyz, dtype=float)
         tgt = np.asarray(target_xyz, dtype=float)

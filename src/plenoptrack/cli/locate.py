@@ -1,6 +1,6 @@
-"""``plenoptrack locate``: 3D particles from one raw frame (seed perspective-shift method).
+"""``plenoptrack locate``: 3D particles from one raw frame (perspective shift, Hall (2019)).
 
-Every parameter of Hall (2019) Table 10 is an option with the seed's default, except
+Every parameter of Hall (2019) Table 10 is an option with the default of Hall (2019), except
 ``--z-lim`` (default: the calibrated depth range) and the optics (main-lens focal length,
 f-number, magnification: default the camera the calibration was fitted with). Output: the
 particles table (DESIGN.md columns plus reprojection RMS and covariance sigmas),

@@ -1,4 +1,4 @@
-"""``plenoptrack theory``: resolution theory of a rig (seed Eqs. 10-13)."""
+"""``plenoptrack theory``: resolution theory of a rig (Hall (2019) Eqs. 10-13)."""
 
 from __future__ import annotations
 

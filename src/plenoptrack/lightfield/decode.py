@@ -39,9 +39,9 @@ def view_offsets(samples1d: int = DEFAULT_SAMPLES1D) -> np.ndarray:
     Parameters
     ----------
     samples1d : int
-        Diameter of the aperture region in sensor pixels (seed Table 10 ``samples1D``,
+        Diameter of the aperture region in sensor pixels (Hall (2019) Table 10 ``samples1D``,
         default 11). A view ``(du, dv)`` is included when ``du**2 + dv**2 <
-        (samples1d / 2)**2``; 11 gives the seed's 97 views.
+        (samples1d / 2)**2``; 11 gives the 97 views of Hall (2019).
 
     Returns
     -------

@@ -63,6 +63,12 @@ class ThinLensSampler:
     """Thin-lens refocusing at ``alpha = l_i' / l_i`` (Hall (2019) Eq. 2).
 
     ``s = u + (s' - u) / alpha``, ``t = v + (t' - v) / alpha`` (all mm).
+
+    References
+    ----------
+    .. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
+       from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
+       University, 2019.
     """
 
     alpha: float
@@ -553,6 +559,12 @@ def refocus(
         views.st_of_pixel(row / K, col / K)`` (mm), i.e. micro-image-centre sensor
         position ``(x0_px + col step_px / K, y0_px + row step_px / K)``; NaN where no (or
         too little) valid light arrives.
+
+    References
+    ----------
+    .. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
+       from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
+       University, 2019.
     """
     k = _check_supersample(supersample)
     smp = _sampler(views, alpha, z_mm, shift_px, sampler)

@@ -1,11 +1,11 @@
-"""3D particle location from perspective views (seed Chapter V).
+"""3D particle location from perspective views (Hall (2019) Chapter V).
 
-* :mod:`plenoptrack.locate.perspective` -- the seed's ``processImage``: :func:`locate`
+* :mod:`plenoptrack.locate.perspective` -- the ``processImage`` of Hall (2019): :func:`locate`
   (raw frame -> particles table) and :func:`locate_views`.
 * :mod:`plenoptrack.locate.cluster` -- shifted-plane k-means clustering of particle
-  images into particles (seed Table 13).
+  images into particles (Hall (2019) Table 13).
 * :mod:`plenoptrack.locate.shape` -- in-plane size and shape from calibrated refocused
-  patches (seed Table 15).
+  patches (Hall (2019) Table 15).
 """
 
 from plenoptrack.locate.cluster import (

@@ -1,23 +1,23 @@
-"""Clustering of particle images into particles (seed Chapter V.B.ii, Table 13).
+"""Clustering of particle images into particles (Hall (2019) Chapter V.B.ii, Table 13).
 
 Every particle image ``(u, v, s_m, t_m)`` (one row of
 :func:`plenoptrack.segment.find_particle_images`) is refocused to a set of planes
-``alpha`` with seed Eq. 14, ``s' = u + (s_m - u) alpha``, ``t' = v + (t_m - v) alpha``. At
-the plane nearest a particle's depth its images form a tight cluster; k-means (scikit-learn's
-``KMeans`` computation, k-means++ initialisation, fixed seed, compiled here:
+``alpha`` with Hall (2019) Eq. 14, ``s' = u + (s_m - u) alpha``, ``t' = v + (t_m - v)
+alpha``. At the plane nearest a particle's depth its images form a tight cluster; k-means
+(scikit-learn's ``KMeans`` computation, k-means++ initialisation, fixed seed, compiled here:
 :mod:`plenoptrack.locate._cluster_kernels`) with ``k`` = the largest number of
 images in one view finds the clusters, and a cluster smaller than the plane's size
 threshold ``T`` is accepted as a particle and its images removed from the planes that
 follow. Planes are visited from the smallest to the largest ``T``; then, while images
 remain unassigned (particles overlapping in every view where ``k`` counted them), ``k`` is
-increased and the planes visited again (the seed's second loop). Finally repeated images
+increased and the planes visited again (the second loop of Hall (2019)). Finally repeated images
 from one view in a particle are removed (the one nearest the cluster centre is kept), the
 optional shape restriction is applied and particles seen in fewer than ``min_views``
 views are dropped.
 
-The size threshold (seed Eq. 15)
---------------------------------
-The OCR text of the seed reads ``T = 1.2 [F/f_n * a_half / (a_s - a_half)]``, which is not
+The size threshold (Hall (2019) Eq. 15)
+---------------------------------------
+The OCR text of Hall (2019) reads ``T = 1.2 [F/f_n * a_half / (a_s - a_half)]``, which is not
 a length of the right size: with ``F/f_n = 26.25`` mm and plane spacings ``|a_s - a_half|``
 of ~0.003 it gives ~9 m. The blur of a point focused at ``alpha_p`` seen on the plane
 ``alpha``: a ray through the aperture point ``u`` meets the plane ``alpha_p`` at the
@@ -31,17 +31,17 @@ that is nearer to the plane ``alpha_s`` than to its neighbours is at the half-wa
     ``T = 1.2 D |alpha_s - alpha_half| / alpha_half``
 
 (the larger of the two sides; an end plane uses its one neighbour on both sides): the
-seed's fraction inverted. Checked on the simulator (``tests/test_cluster.py``): the
+fraction of Hall (2019) inverted. Checked on the simulator (``tests/test_cluster.py``): the
 largest pairwise distance of the true images of a particle projected to a plane is
 ``D_views |alpha - alpha_p| / alpha_p`` within a few per cent, where ``D_views`` (~0.93 D
-for the 97 views of the seed rig) is the extent of the views' effective aperture points,
+for the 97 views of the rig of Hall (2019)) is the extent of the views' effective aperture points,
 and so always below ``D |alpha - alpha_p| / alpha_p``; the OCR form is 5 orders of
 magnitude larger.
 
-Departures from the seed, to make the result robust and the work bounded
--------------------------------------------------------------------------
+Departures from Hall (2019), to make the result robust and the work bounded
+---------------------------------------------------------------------------
 * ``k`` at a plane is ``k_factor`` (default 2) times the largest number of *unassigned*
-  images in one view (the seed's rule, ``k_factor = 1``, applied to what is left), plus
+  images in one view (the rule of Hall (2019), ``k_factor = 1``, applied to what is left), plus
   the increment of the second loop; clusters of one particle split by the surplus centres
   are merged again.
 * A cluster larger than ``T`` may still be accepted by trimming at most
@@ -63,10 +63,10 @@ Departures from the seed, to make the result robust and the work bounded
   ``benchmarks/bench_segment_cluster.py``) at a fraction of the cost (k-means is
   O(n k) per iteration: 48,000 images with k = 500 took ~1-3 s per plane with
   scikit-learn on two cores). Fields with ``k <= 1.5 tile_particles`` use one tile, i.e.
-  the global k-means of the seed.
+  the global k-means of Hall (2019).
 * The second loop stops after ``patience`` increments of ``k`` that accepted nothing, when
   fewer than ``min_views`` views hold unassigned images, or after ``max_extra_k``
-  increments (default: the initial ``k``, the seed's bound, but at most 10). If more than
+  increments (default: the initial ``k``, the bound of Hall (2019), but at most 10). If more than
   ``warn_fraction`` of the images are left unassigned at the end, a ``UserWarning`` gives
   the counts (the field is too dense to cluster reliably).
 """
@@ -142,12 +142,19 @@ class ClusterResult:
 
 
 def project_to_plane(u, v, s, t, alpha):
-    """Seed Eq. 14: ``(s', t') = (u + (s - u) alpha, v + (t - v) alpha)``, mm."""
+    """Hall (2019) Eq. 14: ``(s', t') = (u + (s - u) alpha, v + (t - v) alpha)``, mm.
+
+    References
+    ----------
+    .. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
+       from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
+       University, 2019.
+    """
     return u + (s - u) * alpha, v + (t - v) * alpha
 
 
 def size_thresholds(alphas: np.ndarray, aperture_mm: float, factor: float = 1.2) -> np.ndarray:
-    """Cluster size threshold ``T`` of each plane (seed Eq. 15, corrected), mm.
+    """Cluster size threshold ``T`` of each plane (Hall (2019) Eq. 15, corrected), mm.
 
     Parameters
     ----------
@@ -156,7 +163,7 @@ def size_thresholds(alphas: np.ndarray, aperture_mm: float, factor: float = 1.2)
     aperture_mm : float
         Main-lens aperture diameter ``D = F / f_n``, mm.
     factor : float
-        Allowance for experimental error (the seed's 1.2).
+        Allowance for experimental error (1.2 in Hall (2019)).
 
     Returns
     -------
@@ -164,6 +171,12 @@ def size_thresholds(alphas: np.ndarray, aperture_mm: float, factor: float = 1.2)
         ``factor * D * |alpha_s - alpha_half| / alpha_half``, the larger of the two
         half-way points to the neighbouring planes (an end plane mirrors its one
         neighbour). A single plane gets ``inf`` (every cluster is accepted).
+
+    References
+    ----------
+    .. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
+       from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
+       University, 2019.
     """
     a = np.asarray(alphas, dtype=float)
     n = len(a)
@@ -393,7 +406,7 @@ def cluster_particle_images(
     k_factor: float = 2.0,
     warn_fraction: float = 0.1,
 ) -> ClusterResult:
-    """Sort particle images into particles by shifted-plane k-means (seed Table 13).
+    """Sort particle images into particles by shifted-plane k-means (Hall (2019) Table 13).
 
     Parameters
     ----------
@@ -402,22 +415,22 @@ def cluster_particle_images(
         point), ``s_mm, t_mm`` (centroid on the microlens plane), mm; for the shape
         restriction also ``area_px`` (or ``area_mm2``) and ``eccentricity``.
     alphas : array_like, shape (n_planes,)
-        Refocus parameters of the clustering planes (the seed: ``numClusterPlanes`` planes
-        evenly spaced in ``z`` over ``zLim``, ``alpha = ThinLens.alpha_from_z(z)``).
+        Refocus parameters of the clustering planes (Hall (2019): ``numClusterPlanes``
+        planes evenly spaced in ``z`` over ``zLim``, ``alpha = ThinLens.alpha_from_z(z)``).
     aperture_mm : float
-        Main-lens aperture diameter ``F / f_n``, mm (seed defaults 105 / 4).
+        Main-lens aperture diameter ``F / f_n``, mm (defaults of Hall (2019): 105 / 4).
     min_views : int
-        Smallest number of views a particle must be seen in (seed ``minNumViews``, 10).
+        Smallest number of views a particle must be seen in (Hall (2019) ``minNumViews``, 10).
     restrict_shape : (float, float)
         Largest relative deviation of an image's area and eccentricity from the medians of
-        its particle, as fractions (seed ``restrictShape``; ``inf`` = no restriction).
+        its particle, as fractions (Hall (2019) ``restrictShape``; ``inf`` = no restriction).
     seed : int
         Random state of the k-means++ initialisation.
     max_extra_k : int, optional
-        Most increments of ``k`` in the second loop (default: the initial ``k`` as the
-        seed, at most 10).
+        Most increments of ``k`` in the second loop (default: the initial ``k`` as in
+        Hall (2019), at most 10).
     size_factor : float
-        Allowance multiplying the size threshold (seed: 1.2).
+        Allowance multiplying the size threshold (Hall (2019): 1.2).
     n_init, max_iter : int
         k-means restarts and iterations per run.
     tile_particles : int
@@ -427,10 +440,10 @@ def cluster_particle_images(
     trim_fraction : float
         A cluster larger than ``T`` is still accepted if removing at most this fraction
         of its members (the farthest from its median) leaves a core smaller than ``T``
-        (0: the seed's rule).
+        (0: the rule of Hall (2019)).
     k_factor : float
         ``k`` is ``ceil(k_factor * max images in one view)`` (+ the increment of the second
-        loop). 1 is the seed's rule; the default 2 over-segments, and the split clusters
+        loop). 1 is the rule of Hall (2019); the default 2 over-segments, and the split clusters
         of one particle are merged again (same-plane merge and fragment merge): with
         exactly ``k`` centres k-means often puts one centre on two particles and two on
         one, which left 17 % of 500 synthetic particles unfound (83 % found once, 5.5 s;
@@ -441,7 +454,7 @@ def cluster_particle_images(
         accepted only if the median residual is at most ``fit_tol * T`` and members with
         residuals above ``max(5 x 1.4826 x median, 4 fit_tol T)`` are released. Two
         particles whose images meet within ``T`` at a plane (common in 1.7 MP frames with
-        40 particles) otherwise give one mixed cluster. None: no test (the seed).
+        40 particles) otherwise give one mixed cluster. None: no test (as in Hall (2019)).
     fit_floor_mm : float
         Least consistency tolerance, mm on the microlens plane: the centroid noise does
         not shrink with ``T``, so where the planes are dense in alpha (low magnification)
@@ -458,6 +471,12 @@ def cluster_particle_images(
     ------
     PlenoptrackError
         For missing columns, non-finite coordinates or bad parameters.
+
+    References
+    ----------
+    .. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
+       from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
+       University, 2019.
     """
     need = ["view", "u_mm", "v_mm", "s_mm", "t_mm"]
     missing = [c for c in need if c not in images.columns]

@@ -26,7 +26,8 @@ region's centroid); they are returned as particle images in the
 :data:`plenoptrack.segment.COLUMNS` format with ``region`` the label they came from, so
 the clustering, triangulation and the adding of missing images treat them like any other.
 The locator runs this on every region that is not disc-like (:func:`deblend_candidates`)
-once the seed's loop has converged (:func:`plenoptrack.locate.perspective.locate_views`).
+once the loop of Hall (2019) has converged
+(:func:`plenoptrack.locate.perspective.locate_views`).
 """
 
 from __future__ import annotations

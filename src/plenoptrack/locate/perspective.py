@@ -1,6 +1,6 @@
-"""Depth from perspective: the seed's ``processImage`` (Chapter V, Appendix C Tables 9-15).
+"""Depth from perspective: ``processImage`` of Hall (2019) (Chapter V, App. C Tables 9-15).
 
-One raw frame -> a particles table, in the seed's order:
+One raw frame -> a particles table, in the order of Hall (2019):
 
 1. perspective views within the aperture (``samples1d``), optionally normalised by a
    background (flat-field) image decoded the same way;
@@ -67,61 +67,68 @@ PARTICLE_COLUMNS = [
 
 @dataclass
 class LocateParams:
-    """User parameters of the perspective-shift method (seed Table 10 and additions).
+    """User parameters of the perspective-shift method (Hall (2019) Table 10 and additions).
 
     Attributes
     ----------
     z_lim_mm : (float, float) or None
-        Depth bounds of the search, target frame, mm (seed ``zLim``, [-25, 25]). None
-        (default): the calibrated depth range -- the seed's default assumed a calibration
-        covering +-25 mm; bounds outside the calibrated volume are refused.
+        Depth bounds of the search, target frame, mm (Hall (2019) ``zLim``, [-25, 25]). None
+        (default): the calibrated depth range -- the default of Hall (2019) assumed a
+        calibration covering +-25 mm; bounds outside the calibrated volume are refused.
     samples1d : int
-        Aperture diameter of the views used, in view offsets (seed ``samples1D``, 11).
+        Aperture diameter of the views used, in view offsets (Hall (2019) ``samples1D``, 11).
     radii_mm : (float, float)
-        Accepted particle-image radius, object space mm (seed ``radii``, 0.01-2).
+        Accepted particle-image radius, object space mm (Hall (2019) ``radii``, 0.01-2).
     focal_length_mm, f_number, magnification : float or None
         Main-lens focal length (mm), f-number and nominal magnification (negative), for
         the clustering planes (thin-lens alpha of each plane, Hall (2019) Eq. 14) and
         the cluster size threshold (Eq. 15). None (default): the camera's value (the
         camera file the grid or calibration was made with); a value given here
-        overrides it. (The seed's Table 10 defaults, ``F`` 105 mm and ``Fnum`` 4, were
-        its own lens: a fixed default gives wrong planes for every other lens.)
+        overrides it. (The Table 10 defaults of Hall (2019), ``F`` 105 mm and ``Fnum`` 4,
+        were its own lens: a fixed default gives wrong planes for every other lens.)
     eccentricity : (float, float)
-        Accepted particle-image eccentricity (seed 0-0.8).
+        Accepted particle-image eccentricity (Hall (2019): 0-0.8).
     threshold_window_px : int
-        Averaging window subtracted before thresholding, view px (seed 100).
+        Averaging window subtracted before thresholding, view px (Hall (2019): 100).
     cluster_planes : int
-        Number of clustering planes, evenly spaced in z over ``z_lim_mm`` (seed 10).
+        Number of clustering planes, evenly spaced in z over ``z_lim_mm`` (Hall (2019): 10).
     min_views : int
-        Least number of views a particle must be found in (seed ``minNumViews``, 10).
+        Least number of views a particle must be found in (Hall (2019) ``minNumViews``, 10).
     restrict_shape : (float, float)
         Allowed relative deviation of image area and eccentricity from the particle's
-        medians (seed ``restrictShape``, [inf, inf] = none).
+        medians (Hall (2019) ``restrictShape``, [inf, inf] = none).
     centroid : {"weighted", "binary"}
-        Particle-image centroid (``"binary"`` is the seed's). The clustering's
+        Particle-image centroid (``"binary"`` is that of Hall (2019)). The clustering's
         single-point consistency tolerance follows the centroid noise: 0.1 T for the
         weighted centroids, 0.2 T for the noisier binarised ones (with 0.1 T a third of
         the particles of a sparse test field were left unclustered).
     size_method : {"contrast", "otsu"}
-        In-plane area estimator (``"otsu"`` is the seed's).
+        In-plane area estimator (``"otsu"`` is that of Hall (2019)).
     split_merged : bool
         Split regions made of touching particle images along their necks before the
-        radius / eccentricity limits (:func:`find_particle_images`); False is the seed's
-        segmentation. On the benchmark's dense field it raises the yield from 0.74 to 0.78
-        and cuts the depth scatter of resolvable particles from 0.084 to 0.033 dz.
+        radius / eccentricity limits (:func:`find_particle_images`); False is the
+        segmentation of Hall (2019). On the benchmark's dense field it raises the yield
+        from 0.74 to 0.78 and cuts the depth scatter of resolvable particles from 0.084 to
+        0.033 dz.
     add_radius_px : float
         Allowable distance of an added image from its predicted position, view px (the
-        seed's "allowable radius"; it is also at least 6 x the particle's reprojection
-        RMS).
+        "allowable radius" of Hall (2019); it is also at least 6 x the particle's
+        reprojection RMS).
     max_rounds : int
         Most passes of the cluster / triangulate / add loop.
     deblend : bool
         Once no more particles are found, re-measure the regions that are not disc-like
         as unions of 1-6 discs (:mod:`plenoptrack.locate.deblend`) and run the loop again
         with the disc centres: particles that overlap a neighbour in every view are
-        located (False: the seed's behaviour).
+        located (False: the behaviour of Hall (2019)).
     seed : int
         Random state of k-means.
+
+    References
+    ----------
+    .. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
+       from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
+       University, 2019.
     """
 
     z_lim_mm: tuple[float, float] | None = None
@@ -234,7 +241,7 @@ def locate(
     params: LocateParams | None = None,
     raw_path=None,
 ) -> LocateResult:
-    """Locate particles in one raw plenoptic frame (seed ``processImage``).
+    """Locate particles in one raw plenoptic frame (Hall (2019) ``processImage``).
 
     Parameters
     ----------
@@ -249,19 +256,25 @@ def locate(
         Default: the camera the calibration was fitted with, else the grid's (they must
         agree where both are set, :func:`plenoptrack.camera.choose_camera`).
     background : ndarray (H, W) or WhiteField, optional
-        Background (flat-field) image: the views are divided by its views (seed
+        Background (flat-field) image: the views are divided by its views (Hall (2019)
         ``backgroundNormalization``). For a sequence of frames decode it once with
         :func:`plenoptrack.lightfield.decode.decode_white` (same ``samples1d``) and pass
         that: the same result, 0.1-0.4 s less per frame.
     dark : ndarray (H, W), optional
         Dark frame, subtracted from the frame (and from an undecoded background).
     params : LocateParams, optional
-        Table 10 parameters (defaults as the seed, see :class:`LocateParams`; optics
-        values left unset come from the camera).
+        Table 10 parameters (defaults as in Hall (2019), see :class:`LocateParams`;
+        optics values left unset come from the camera).
 
     Returns
     -------
     LocateResult
+
+    References
+    ----------
+    .. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
+       from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
+       University, 2019.
     """
     params = params or LocateParams()
     params.validate()
@@ -305,12 +318,18 @@ def _depth_limits(model: LightFieldModel, z_lim) -> tuple[float, float]:
 
 def confidence(n_views: np.ndarray, n_possible: int, d_mm: np.ndarray, z_mm: np.ndarray,
                depth_mm: float, floor_mm: float) -> np.ndarray:
-    """Seed Eq. 16: ``C = (n_v / n_p) / (d / z_n)``.
+    """Hall (2019) Eq. 16: ``C = (n_v / n_p) / (d / z_n)``.
 
     ``d``: mean distance between measured and calculated ``(s, t)`` over the particle's
     views, mm; ``z_n = |z| / depth``: the depth from the nominal focal plane (Z = 0)
     normalised by the volume depth. ``|z|`` is floored at ``floor_mm`` (the depth
-    resolution): the seed's form is zero for every particle on the focal plane.
+    resolution): the form of Hall (2019) is zero for every particle on the focal plane.
+
+    References
+    ----------
+    .. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
+       from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
+       University, 2019.
     """
     zn = np.maximum(np.abs(z_mm), floor_mm) / depth_mm
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -320,7 +339,14 @@ def confidence(n_views: np.ndarray, n_possible: int, d_mm: np.ndarray, z_mm: np.
 
 def locate_views(views: Views, model: LightFieldModel, *,
                  params: LocateParams | None = None) -> LocateResult:
-    """:func:`locate` on perspective views already computed."""
+    """:func:`locate` on perspective views already computed (Hall (2019) Chapter V).
+
+    References
+    ----------
+    .. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
+       from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
+       University, 2019.
+    """
     params = params or LocateParams()
     params.validate()
     t0 = time.perf_counter()

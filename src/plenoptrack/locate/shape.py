@@ -1,4 +1,4 @@
-"""In-plane size and shape of located particles (seed Chapter V.B.v, Appendix C Table 15).
+"""In-plane size and shape of located particles (Hall (2019) Chapter V.B.v, App. C Table 15).
 
 For every particle a small **refocused patch** is built at its measured depth, directly in
 object space and through the calibration, so it works for any
@@ -9,21 +9,21 @@ object space and through the calibration, so it works for any
 that point through the view's aperture point ``(u_m, v_m)`` meets the microlens plane at
 ``model.project((X, Y, Z), (u_m, v_m))``; view ``m`` is read there (bilinear, NaN-aware)
 and the reads are averaged over the views. Only the views where the particle was found are
-used, as the seed does, so occluding neighbours and vignetted views stay out.
+used, as Hall (2019) does, so occluding neighbours and vignetted views stay out.
 
 ``project`` is evaluated on a 3 x 3 lattice of nodes spanning each patch and view and
 interpolated biquadratically (exact for the thin lens, whose map at fixed depth and
 aperture point is affine, and to third order for a smooth polynomial calibration), so the
 cost is ``9 P V`` model evaluations plus one compiled pass over the patch pixels.
 
-The patch is segmented with Otsu's threshold (seed) and the connected region at the
+The patch is segmented with Otsu's threshold (Hall (2019)) and the connected region at the
 particle's position is measured with the definitions of :func:`skimage.measure.regionprops`
 (compiled, :func:`_measure_kernel`; the NumPy / scikit-image steps of :func:`_measure_one`
 are the reference it is tested against, and the fallback where the particle's position
 misses the region). Two area estimators:
 
 ``"otsu"``
-    The seed's: pixel count of the thresholded region times ``h**2``. The refocused image
+    That of Hall (2019): pixel count of the thresholded region times ``h**2``. The refocused image
     of a particle is blurred over one to two patch pixels (the microlens pitch in object
     space is the in-plane resolution), so this area depends on where the threshold falls
     on the blurred edge.
@@ -583,7 +583,7 @@ def measure_shapes(
     method: str = DEFAULT_METHOD,
     max_dz_mm: float = np.inf,
 ) -> pd.DataFrame:
-    """In-plane size and shape of particles from refocused patches (seed Table 15, end).
+    """In-plane size and shape of particles from refocused patches (Hall (2019) Table 15, end).
 
     Parameters
     ----------
@@ -624,6 +624,12 @@ def measure_shapes(
         +Y, degrees in (-90, 90]; +Y is the image row direction, so on an image displayed
         with rows downwards positive angles turn clockwise). A row is NaN when the particle
         cannot be measured (no views, no valid patch, no region at its position).
+
+    References
+    ----------
+    .. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
+       from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
+       University, 2019.
     """
     if method not in METHODS:
         raise PlenoptrackError(f"unknown shape method {method!r}; choose one of {METHODS}")

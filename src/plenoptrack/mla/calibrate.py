@@ -355,8 +355,8 @@ def _detect_lattice(img: np.ndarray, layout: str | None, source) -> _Lattice:
     pp = masked.flat[pidx]
     # the first order is the lowest-frequency strong peak, not always the strongest: where
     # the micro-images nearly fill their cells (f-number matched; e.g. a 50 mm f/2.8 lens
-    # behind the seed's f/4 microlenses: 13.3 px discs on a 14 px hexagonal pitch) the
-    # disc's transform is near its first zero at the first order, and the second order
+    # behind the f/4 microlenses of Hall (2019): 13.3 px discs on a 14 px hexagonal pitch)
+    # the disc's transform is near its first zero at the first order, and the second order
     # (pitch / sqrt(3), turned 30 deg) is 3x stronger
     mags = np.linalg.norm(pk, axis=1)
     strong = pp >= FIRST_ORDER_MIN_POWER * p1

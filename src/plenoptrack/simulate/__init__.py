@@ -3,7 +3,7 @@
 Usage::
 
     from plenoptrack.simulate import small_camera, render, White, PointSource, DotCard
-    cam = small_camera(width_px=400, height_px=300)          # seed optics, small sensor
+    cam = small_camera(width_px=400, height_px=300)          # Hall (2019) optics, small sensor
     centres = micro_image_centres(cam)                      # i, j, x_px, y_px, inside, s_mm, t_mm
     white = render(cam, White(), noise=False)                # flat field, counts [row, col]
     white.image, white.truth["micro_images"], white.meta["white_level_counts"]

@@ -8,7 +8,7 @@ Frames (see ``docs/conventions.md``):
   and ``(s, t)`` (microlens plane) are in this frame, mm.
 * *image-aligned camera frame* (object space): the physical frame turned by 180 degrees
   about the optical axis, origin on the axis at the nominal focal plane, ``z`` away from
-  the camera. This is the frame of seed Eq. 5 (``x = s / -M`` at ``z = 0``).
+  the camera. This is the frame of Hall (2019) Eq. 5 (``x = s / -M`` at ``z = 0``).
 * *target frame*: where scene objects are given. A point ``q`` of the target frame sits at
   ``R q + T`` in the image-aligned camera frame, ``R = R_y(about_y) R_x(about_x)``
   (right-handed rotations: a positive ``about_y`` brings the target's +x side towards the

@@ -132,7 +132,7 @@ class SphereField:
         Columns ``x_mm, y_mm, z_mm, diameter_mm`` (target frame, mm).
     backlit : bool
         True: the spheres (radiance 0) shadow a uniform background of radiance
-        ``background`` (the seed's backlit experiments). False: spheres of radiance
+        ``background`` (the backlit experiments of Hall (2019)). False: spheres of radiance
         ``radiance`` on a black background.
     background, radiance : float
         Relative radiances.
