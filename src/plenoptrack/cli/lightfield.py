@@ -179,7 +179,7 @@ def views_cmd(
 
     from plenoptrack.lightfield import perspective_views
 
-    known = lf.camera is not None and lf.camera.has_optics
+    known = lf.has_optics
     uv = lf.uv_mm if known else None
     if hex_native:
         images, ij_min = lf.lattice_images()

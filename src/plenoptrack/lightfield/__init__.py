@@ -35,9 +35,14 @@ from plenoptrack.lightfield.refocus import (
     refocus_plane,
     shift_from_alpha,
     shift_k,
+)
+from plenoptrack.lightfield.views import (
+    Resampler,
+    Views,
+    default_step_px,
+    perspective_views,
     supersampled_shape,
 )
-from plenoptrack.lightfield.views import Resampler, Views, default_step_px, perspective_views
 
 __all__ = [
     "DEFAULT_SAMPLES1D",

@@ -124,6 +124,18 @@ class ViewGeometry:
             return self.camera
         return self.grid.require_camera()
 
+    @property
+    def optics_camera(self) -> Camera | None:
+        """The camera (the views' own, else the grid's) when it gives millimetre
+        light-field coordinates (:attr:`Camera.has_optics`), else None."""
+        cam = self.camera if self.camera is not None else self.grid.camera
+        return cam if cam is not None and cam.has_optics else None
+
+    @property
+    def has_optics(self) -> bool:
+        """True when ``(u, v)`` and ``(s, t)`` in mm are known (see :attr:`optics_camera`)."""
+        return self.optics_camera is not None
+
     def view_index(self, du_px: float, dv_px: float) -> int:
         """Index of the view at offset ``(du_px, dv_px)`` (exact match within 1e-6 px)."""
         d = np.abs(self.offsets_px - np.array([du_px, dv_px], dtype=float)).max(axis=1)

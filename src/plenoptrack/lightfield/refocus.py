@@ -38,7 +38,7 @@ import pandas as pd
 from numba import njit, prange
 
 from plenoptrack.errors import PlenoptrackError
-from plenoptrack.lightfield.views import Views
+from plenoptrack.lightfield.views import Views, check_supersample, supersampled_shape
 
 DEFAULT_MIN_WEIGHT = 0.05
 
@@ -495,19 +495,6 @@ def refocus_plane(views: Views, alpha: float | None = None, *, z_mm: float | Non
     return RefocusPlane(smp, shift, a, z)
 
 
-def _check_supersample(supersample) -> int:
-    if isinstance(supersample, bool) or int(supersample) != supersample or supersample < 1:
-        raise PlenoptrackError(f"supersample must be an integer >= 1, got {supersample!r}")
-    return int(supersample)
-
-
-def supersampled_shape(shape: tuple[int, int], supersample: int) -> tuple[int, int]:
-    """Output shape ``((n_rows - 1) K + 1, (n_cols - 1) K + 1)`` of views of ``shape``
-    refocused with ``supersample = K``."""
-    k = _check_supersample(supersample)
-    return (shape[0] - 1) * k + 1, (shape[1] - 1) * k + 1
-
-
 def refocus(
     views: Views,
     alpha: float | None = None,
@@ -566,7 +553,7 @@ def refocus(
        from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
        University, 2019.
     """
-    k = _check_supersample(supersample)
+    k = check_supersample(supersample)
     smp = _sampler(views, alpha, z_mm, shift_px, sampler)
     w = aperture_weights(views, aperture)
     total = float(w.sum())
@@ -667,7 +654,7 @@ def focal_stack(
     values = list(values) if key == "sampler" else np.atleast_1d(values).astype(float)
     if not len(values):
         raise PlenoptrackError("a focal stack needs at least one plane")
-    k = _check_supersample(supersample)
+    k = check_supersample(supersample)
     planes = [refocus_plane(views, **{key: val}) for val in values]
     images = np.empty((len(planes), *supersampled_shape(views.shape, k)), dtype=np.float32)
     for i, pl in enumerate(planes):

@@ -231,18 +231,6 @@ class Views(ViewGeometry):
         """``(n_rows, n_cols)`` of each view."""
         return int(self.images.shape[1]), int(self.images.shape[2])
 
-    @property
-    def optics_camera(self) -> Camera | None:
-        """The camera (the views' own, else the grid's) when it gives millimetre
-        light-field coordinates (:attr:`Camera.has_optics`), else None."""
-        cam = self.camera if self.camera is not None else self.grid.camera
-        return cam if cam is not None and cam.has_optics else None
-
-    @property
-    def has_optics(self) -> bool:
-        """True when ``(u, v)`` and ``(s, t)`` in mm are known (see :attr:`optics_camera`)."""
-        return self.optics_camera is not None
-
     def geometry(self, supersample: int = 1) -> dict[str, Any]:
         """Pixel geometry of an image on this grid, refined ``supersample`` times, for
         file metadata.
@@ -259,10 +247,10 @@ class Views(ViewGeometry):
             ``n_rows, n_cols, x0_px, y0_px, step_px, supersample, mapping_px`` and, with
             optics, ``s0_mm, t0_mm, step_mm, mapping``.
         """
-        k = int(supersample)
-        n_r, n_c = self.shape
+        k = check_supersample(supersample)
+        n_rows, n_cols = supersampled_shape(self.shape, k)
         out: dict[str, Any] = {
-            "n_rows": (n_r - 1) * k + 1, "n_cols": (n_c - 1) * k + 1,
+            "n_rows": n_rows, "n_cols": n_cols,
             "x0_px": float(self.x0_px), "y0_px": float(self.y0_px),
             "step_px": float(self.step_px) / k, "supersample": k,
             "mapping_px": "x_px = x0_px + col * step_px, y_px = y0_px + row * step_px "
@@ -307,6 +295,20 @@ class Views(ViewGeometry):
         s, _ = self.st_of_pixel(0.0, np.arange(self.shape[1]))
         _, t = self.st_of_pixel(np.arange(self.shape[0]), 0.0)
         return s, t
+
+
+def check_supersample(supersample) -> int:
+    """``supersample`` as an int, or a clear error when it is not an integer >= 1."""
+    if isinstance(supersample, bool) or int(supersample) != supersample or supersample < 1:
+        raise PlenoptrackError(f"supersample must be an integer >= 1, got {supersample!r}")
+    return int(supersample)
+
+
+def supersampled_shape(shape: tuple[int, int], supersample: int) -> tuple[int, int]:
+    """Shape ``((n_rows - 1) K + 1, (n_cols - 1) K + 1)`` of an image on the grid of views
+    of ``shape`` refined ``supersample = K`` times (pixel (0, 0) coincides)."""
+    k = check_supersample(supersample)
+    return (shape[0] - 1) * k + 1, (shape[1] - 1) * k + 1
 
 
 def _cached_resampler(grid: MicrolensGrid, step_px: float | None) -> Resampler:
