@@ -260,6 +260,16 @@ class Camera:
                     out.append((f"[{name}] {f.name}", x, y))
         return out
 
+    def difference(self, other: Camera) -> str | None:
+        """The first of :meth:`differences` in words (``"[main_lens] f_number: 2.8 vs
+        4.0"``, plus how many more), or None when the cameras agree."""
+        diff = self.differences(other)
+        if not diff:
+            return None
+        key, a, b = diff[0]
+        more = f" (and {len(diff) - 1} more)" if len(diff) > 1 else ""
+        return f"{key}: {a!r} vs {b!r}{more}"
+
     # ------------------------------------------------------------------ derived
     def need(self, section: str, key: str) -> float:
         """The value of ``[section] key``, or a clear error naming it when it is unset."""
@@ -369,13 +379,10 @@ def choose_camera(
         return None, None
     first, src = have[0]
     for other, osrc in have[1:]:
-        diff = first.differences(other)
+        diff = first.difference(other)
         if diff:
-            key, a, b = diff[0]
-            more = f" (and {len(diff) - 1} more)" if len(diff) > 1 else ""
-            raise PlenoptrackError(
-                f"{src} and {osrc} disagree on the camera's {key}: {a!r} vs {b!r}{more}; "
-                "give --camera to say which optics to use")
+            raise PlenoptrackError(f"{src} and {osrc} disagree on the camera's {diff}; give "
+                                   "--camera to say which optics to use")
     return first, None if src is None else str(src)
 
 

@@ -101,12 +101,11 @@ def fit_cmd(
     inp = load_inputs(mla, camera=camera)
     grid, cam = inp.grid, inp.camera
     if camera is not None and grid.camera is not None:
-        diff = cam.differences(grid.camera)
+        diff = cam.difference(grid.camera)
         if diff:
-            key, a, b = diff[0]
-            warnings.warn(f"{camera} and the camera of {mla} differ on {key} ({a!r} vs {b!r}); "
-                          f"the calibration keeps {camera}'s, so later verbs given both "
-                          f"{out} and {mla} need --camera", stacklevel=1)
+            warnings.warn(f"{camera} and the camera of {mla} differ ({diff}); the "
+                          f"calibration keeps {camera}'s, so later verbs given both {out} "
+                          f"and {mla} need --camera", stacklevel=1)
     tg = read_manifest(targets)
     w, dk = _image(white, grid), _image(dark, grid)
     with progress("measuring targets", len(tg)) as advance:

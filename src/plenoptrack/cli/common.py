@@ -71,12 +71,11 @@ def load_inputs(mla: Path, *, camera: Path | None = None, calibration: Path | No
         cal = CalibrationFile.load(calibration, grid)
     explicit = load_camera(camera)
     if explicit is not None and cal is not None and cal.camera is not None:
-        diff = explicit.differences(cal.camera)
+        diff = explicit.difference(cal.camera)
         if diff:
-            key, a, b = diff[0]
-            warnings.warn(f"{camera} differs from the camera {calibration} was fitted with on "
-                          f"{key} ({a!r} vs {b!r}): the calibration's ray coordinates assume "
-                          "the latter", stacklevel=2)
+            warnings.warn(f"{camera} differs from the camera {calibration} was fitted with "
+                          f"({diff}): the calibration's ray coordinates assume the latter",
+                          stacklevel=2)
     stored: list[tuple[Any, Any]] = [(grid.camera, mla)]
     if cal is not None:
         stored.insert(0, (cal.camera, calibration))
