@@ -33,11 +33,11 @@ from plenoptrack.calibration.dlfc import DLFC
 from plenoptrack.calibration.model import LightFieldModel
 from plenoptrack.calibration.thinlens import ThinLensModel
 from plenoptrack.camera import Camera
-from plenoptrack.defaults import CALIBRATION_METHODS
+from plenoptrack.defaults import CALIBRATION_METHODS, DEFAULT_SAMPLES1D
 from plenoptrack.errors import PlenoptrackError
 from plenoptrack.io import read_image, read_json, read_table, write_json
 from plenoptrack.lightfield import decode, perspective_views
-from plenoptrack.lightfield.decode import DEFAULT_SAMPLES1D, decode_white
+from plenoptrack.lightfield.decode import decode_white
 from plenoptrack.mla.grid import MicrolensGrid
 from plenoptrack.targets import detect_target
 

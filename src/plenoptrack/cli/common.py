@@ -96,13 +96,6 @@ def load_inputs(mla: Path, *, camera: Path | None = None, calibration: Path | No
     return Inputs(grid=grid, camera=cam, camera_source=src, calibration=cal)
 
 
-def load_grid_camera(mla: Path, camera: Path | None):
-    """The microlens grid and the camera to use with it (``--camera`` overrides the MLA
-    file's), validated: sizes agree and the optics give millimetre coordinates."""
-    inp = load_inputs(mla, camera=camera)
-    return inp.grid, inp.camera
-
-
 def check_output(path: Path, *, overwrite: bool = True) -> Path:
     """Validate an output path: its folder must exist."""
     parent = path.parent if str(path.parent) else Path(".")
