@@ -30,3 +30,13 @@ def fails(capsys, *args, match: str) -> str:
     assert len(lines) == 1 and lines[0].startswith("error: "), err
     assert match in lines[0], lines[0]
     return lines[0]
+
+
+def sh(*args) -> None:
+    """Run a verb (as a shell script would, output not captured); assert exit code 0.
+
+    For module-scoped fixtures that build a rig through the CLI (``capsys`` is
+    function-scoped)."""
+    with pytest.raises(SystemExit) as exc:
+        main([str(a) for a in args])
+    assert exc.value.code == 0, args

@@ -14,10 +14,9 @@ import json
 import numpy as np
 import pandas as pd
 import pytest
-from _cli import fails, ok
+from _cli import fails, ok, sh
 
 from plenoptrack.camera import Camera
-from plenoptrack.cli import main
 from plenoptrack.io import read_image
 
 SPACING = 0.8
@@ -27,11 +26,6 @@ SPACING = 0.8
 def chain(tmp_path_factory):
     """Simulate a rig, calibrate it through the CLI; returns the folder."""
     d = tmp_path_factory.mktemp("cli_cal")
-    def sh(*args):
-        with pytest.raises(SystemExit) as exc:
-            main([str(a) for a in args])
-        assert exc.value.code == 0, args
-
     sh("simulate", "camera", "-o", d / "cam.toml", "--width-px", 480, "--height-px", 360,
        "--distortion-k1", 0.05)
     sh("simulate", "white", "-c", d / "cam.toml", "-o", d / "white.tif",

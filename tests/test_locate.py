@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from _scenes import sphere_lattice
 
 from plenoptrack.cli import main as cli_main
 from plenoptrack.errors import PlenoptrackError
@@ -43,19 +44,7 @@ def rig():
 def spheres(rig):
     """15 spheres 0.5-1 mm on a jittered 5 x 3 lattice over 80 % x 70 % of the field, one
     per depth step over z = -6 .. 6 mm (shuffled): no two merge in more than a few views."""
-    rng = np.random.default_rng(3)
-    cam = rig.camera
-    mag = abs(cam.main_lens.magnification)
-    w = cam.sensor.width_px * cam.sensor.pixel_pitch_mm / mag
-    h = cam.sensor.height_px * cam.sensor.pixel_pitch_mm / mag
-    x, y = np.meshgrid(np.linspace(-0.4 * w, 0.4 * w, 5), np.linspace(-0.35 * h, 0.35 * h, 3))
-    n = x.size
-    return pd.DataFrame({
-        "x_mm": x.ravel() + rng.uniform(-0.2, 0.2, n),
-        "y_mm": y.ravel() + rng.uniform(-0.2, 0.2, n),
-        "z_mm": rng.permutation(np.linspace(-6.0, 6.0, n)),
-        "diameter_mm": rng.uniform(0.5, 1.0, n),
-    })
+    return sphere_lattice(rig.camera, fill=(0.4, 0.35), z_mm=(-6.0, 6.0))
 
 
 @pytest.fixture(scope="module")
@@ -370,15 +359,7 @@ def test_low_magnification_rectangular_rig():
     rig = simulated_calibration(cam, tilt_deg=(-2.0, 4.0), z_range_mm=(-15.0, 15.0),
                                 planes=9, spacing_mm=1.2, dot_diameter_mm=0.6)
     res = cam.resolution()
-    rng = np.random.default_rng(3)
-    w = cam.sensor.width_px * cam.sensor.pixel_pitch_mm / 0.35
-    h = cam.sensor.height_px * cam.sensor.pixel_pitch_mm / 0.35
-    x, y = np.meshgrid(np.linspace(-0.3 * w, 0.3 * w, 5), np.linspace(-0.3 * h, 0.3 * h, 3))
-    n = x.size
-    truth = pd.DataFrame({"x_mm": x.ravel() + rng.uniform(-0.2, 0.2, n),
-                          "y_mm": y.ravel() + rng.uniform(-0.2, 0.2, n),
-                          "z_mm": rng.permutation(np.linspace(-10.0, 10.0, n)),
-                          "diameter_mm": rng.uniform(0.5, 1.0, n)})
+    truth = sphere_lattice(cam, fill=(0.3, 0.3), z_mm=(-10.0, 10.0))
     img = rig.render(SphereField(truth), rays_per_pixel=16, seed=7).image
     for centroid in ("weighted", "binary"):
         r = locate(img, rig.grid, rig.calibration, background=rig.white,

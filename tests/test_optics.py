@@ -17,10 +17,10 @@ from dataclasses import replace
 import numpy as np
 import pandas as pd
 import pytest
-from _cli import fails, ok, run
+from _cli import fails, ok, run, sh
+from _scenes import sphere_lattice
 
 from plenoptrack.camera import Camera, choose_camera
-from plenoptrack.cli import main
 from plenoptrack.errors import PlenoptrackError
 from plenoptrack.locate.perspective import LocateParams, locate
 from plenoptrack.simulate import SphereField, small_camera
@@ -72,14 +72,7 @@ def test_white_image_of_a_matched_rig_gives_the_true_pitch(rig50):
 
 
 def test_locate_optics_defaults_come_from_the_camera(rig50):
-    rng = np.random.default_rng(3)
-    w, h = 800 * 0.0055 / 0.5, 600 * 0.0055 / 0.5
-    x, y = np.meshgrid(np.linspace(-0.4 * w, 0.4 * w, 5), np.linspace(-0.35 * h, 0.35 * h, 3))
-    n = x.size
-    truth = pd.DataFrame({"x_mm": x.ravel() + rng.uniform(-0.2, 0.2, n),
-                          "y_mm": y.ravel() + rng.uniform(-0.2, 0.2, n),
-                          "z_mm": rng.permutation(np.linspace(-6.0, 6.0, n)),
-                          "diameter_mm": rng.uniform(0.5, 1.0, n)})
+    truth = sphere_lattice(rig50.camera, fill=(0.4, 0.35), z_mm=(-6.0, 6.0))
     frame = rig50.render(SphereField(truth), rays_per_pixel=16, seed=7).image
 
     def run_with(**kw):
@@ -122,11 +115,6 @@ def chain(tmp_path_factory):
     disagrees (f/4), and a calibration file without a camera (as written before)."""
     d = tmp_path_factory.mktemp("optics")
 
-    def sh(*args):
-        with pytest.raises(SystemExit) as exc:
-            main([str(a) for a in args])
-        assert exc.value.code == 0, args
-
     sh("simulate", "camera", "-o", d / "cam.toml", "--width-px", 640, "--height-px", 480,
        "--focal-length-mm", 50, "--f-number", 2.8, "--distortion-k1", 0.05)
     cam = Camera.from_toml(d / "cam.toml")
@@ -161,11 +149,6 @@ def reference(chain):
     """``locate`` and ``calibrate check`` with the camera only in the calibration file
     (written to p_cal.csv and dots.csv) and their output lines."""
     d = chain
-
-    def sh(*args):
-        with pytest.raises(SystemExit) as exc:
-            main([str(a) for a in args])
-        assert exc.value.code == 0, args
 
     sh("calibrate", "check", d / "cal.json", d / "held.tif", "--z-mm", 3, "-m", d / "mla.json",
        "--white", d / "white.tif", "-o", d / "dots.csv")
