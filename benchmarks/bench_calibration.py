@@ -16,7 +16,14 @@ Usage::
 
 Printed per size: per-stage seconds (decode, views, detect, reconcile, focal stacks, fit,
 held-out diagnostics), the total per method, and the leave-one-plane-out RMS error per axis
-in mm and as fractions of the rig's dz and dx (seed Eqs. 10-11).
+in mm and as fractions of the rig's dz and dx (seed Eqs. 10-11). Run time (2 cores): 1.7 MP
+about 1 min for the three methods (plus ~30 s rendering once); 29 MP about 8 min (plus
+~2 min rendering once).
+
+Results: printed, and saved to ``benchmarks/results/calibration.json`` by the complete
+run (``--size both``, every method); a run of one size saves
+``calibration_SIZE.json`` (the default run: ``calibration_small.json``), and a subset of
+the methods adds them to the name (e.g. ``calibration_full_dlfc.json``).
 """
 
 from __future__ import annotations
@@ -52,13 +59,18 @@ def _timed(name: str, fn):
     return inner
 
 
-# per-stage timers inside measure_targets (module attributes it looks up at call time)
-F.decode = _timed("decode", F.decode)
-F.perspective_views = _timed("views", F.perspective_views)
-F.detect_target = _timed("detect dots", F.detect_target)
-F.reconcile_planes = _timed("reconcile", F.reconcile_planes)
-F._stack_dots = _timed("focal stacks (vdw)", F._stack_dots)
-F.read_image = _timed("read image", F.read_image)
+#: Per-stage timers inside measure_targets: (timer, name in the globals of the module that
+#: defines measure_targets, looked up at call time -- names it does not have are not timed --,
+#: column of the saved table).
+STAGES = (("read image", "read_image", "read_image_s"), ("decode", "decode", "decode_s"),
+          ("views", "perspective_views", "views_s"),
+          ("detect dots", "detect_target", "detect_dots_s"),
+          ("reconcile", "reconcile_planes", "reconcile_s"),
+          ("focal stacks (vdw)", "_stack_dots", "focal_stacks_vdw_s"))
+_MEASURE = F.measure_targets.__globals__
+for _stage, _attr, _ in STAGES:
+    if _attr in _MEASURE:
+        _MEASURE[_attr] = _timed(_stage, _MEASURE[_attr])
 
 SIZES = {
     # name: (camera, spacing mm, dot diameter mm, rays per pixel)
@@ -104,7 +116,7 @@ def bench(size: str, folder: Path, methods: list[str]) -> dict[str, float]:
     h, w = cam.sensor.height_px, cam.sensor.width_px
     print(f"\n== {size}: {w} x {h} px ({w * h / 1e6:.1f} MP), {len(targets)} images, "
           f"dz {res.dz_mm:.3f} mm, dx {res.dx_mm:.3f} mm")
-    totals = {}
+    records = []
     for method in methods:
         TIMES.clear()
         t0 = time.perf_counter()
@@ -118,7 +130,6 @@ def bench(size: str, folder: Path, methods: list[str]) -> dict[str, float]:
         diag = F.diagnose(model, obs, method=method, order=order, camera=cam)
         t3 = time.perf_counter()
         total = t3 - t0
-        totals[method] = total
         s = diag.summary
         stages = ", ".join(f"{k} {v:.1f}" for k, v in TIMES.items())
         sel = (" (auto: " + ", ".join(f"order {k} {v:.3f}" for k, v in scores.items()) + ")"
@@ -132,7 +143,12 @@ def bench(size: str, folder: Path, methods: list[str]) -> dict[str, float]:
             x, y, z = (s[f"heldout_rms_{a}_mm"] for a in "xyz")
             print(f"   leave-one-plane-out RMS: x {x:.4f} y {y:.4f} z {z:.4f} mm = "
                   f"x {x / res.dx_mm:.3f} y {y / res.dx_mm:.3f} dx, z {z / res.dz_mm:.3f} dz")
-    return totals
+        records.append({"size": size, "width_px": w, "height_px": h, "images": len(targets),
+                        "dz_mm": res.dz_mm, "dx_mm": res.dx_mm, "method": method,
+                        "order": order, "order_scores": scores, "total_s": total,
+                        "measure_s": t1 - t0, "fit_s": t2 - t1, "diagnostics_s": t3 - t2,
+                        "stages_s": dict(TIMES), "summary": dict(s)})
+    return records
 
 
 def main() -> None:
@@ -146,12 +162,68 @@ def main() -> None:
     limits = {"small": 30.0, "full": 180.0}
     sizes = ["small", "full"] if args.size == "both" else [args.size]
     summary = []
+    records = []
     for size in sizes:
-        totals = bench(size, args.cache / size, args.methods)
-        for m, t in totals.items():
+        recs = bench(size, args.cache / size, args.methods)
+        records += recs
+        for rec in recs:
+            m, t = rec["method"], rec["total_s"]
             flag = "OK" if t <= limits[size] else "MISSED"
             summary.append(f"{size:5s} {m:8s} {t:7.1f} s  (target {limits[size]:.0f} s) {flag}")
     print("\n" + "\n".join(summary))
+    _save(records, args.size, args.methods, limits)
+
+
+def _save(records: list[dict], size: str, methods: list[str], limits: dict) -> None:
+    """Save the printed figures as ``benchmarks/results/calibration[_SIZE][_METHODS].json``."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from _results import rnd, save, sig, table, variant
+
+    speed, stages, acc = [], [], []
+    for r in records:
+        s, lim = r["summary"], limits[r["size"]]
+        mp = f"{r['size']} ({r['width_px'] * r['height_px'] / 1e6:.1f} MP)"
+        speed.append([mp, r["method"], r["order"], rnd(r["total_s"], 1), rnd(r["measure_s"], 1),
+                      rnd(r["fit_s"], 2), rnd(r["diagnostics_s"], 1), lim,
+                      "yes" if r["total_s"] <= lim else "no"])
+        stages.append([mp, r["method"]] + [rnd(r["stages_s"].get(k), 1) for k, _, _ in STAGES])
+        ho = [s.get(f"heldout_rms_{a}_mm") for a in "xyz"]
+        acc.append([mp, r["method"], r["order"], s.get("n_dots"), s.get("n_observations"),
+                    s.get("n_views"), sig(s["rms_residual_mm"] * 1e3),
+                    *(sig(v) for v in ho),
+                    sig(ho[0] / r["dx_mm"] if ho[0] is not None else None),
+                    sig(ho[1] / r["dx_mm"] if ho[1] is not None else None),
+                    sig(ho[2] / r["dz_mm"] if ho[2] is not None else None)])
+    rigs = {r["size"]: r for r in records}
+    out = save("calibration",
+               variant=variant(None if size == "both" else size,
+                               None if set(methods) == set(F.METHOD_NAMES)
+                               else "-".join(methods)),
+               title="Volumetric calibration from 11 dot cards: time and held-out error",
+               script="benchmarks/bench_calibration.py",
+               tables=[table("Seconds per method: measure (targets) + order selection and fit "
+                             "+ held-out diagnostics, against the target",
+                             ["size", "method", "order", "total_s", "measure_s", "fit_s",
+                              "diagnostics_s", "target_s", "met"], speed),
+                       table("Seconds per stage of measuring the targets",
+                             ["size", "method"] + [c for _, _, c in STAGES], stages),
+                       table("Fit residual and leave-one-plane-out RMS error",
+                             ["size", "method", "order", "dots", "observations", "views",
+                              "fit_residual_um", "heldout_x_mm", "heldout_y_mm",
+                              "heldout_z_mm", "heldout_x_dx", "heldout_y_dx", "heldout_z_dz"],
+                             acc)],
+               notes=["rigs: " + "; ".join(
+                   f"{k} {r['width_px']} x {r['height_px']} px, {r['images']} cards z -10 .. "
+                   f"10 mm (spacing {SIZES[k][1]} mm, dots {SIZES[k][2]} mm, "
+                   f"{SIZES[k][3]} rays per pixel), dz {r['dz_mm']:.3f} mm, dx "
+                   f"{r['dx_mm']:.3f} mm" for k, r in rigs.items()),
+                      "every rig: radial distortion k1 = 0.05, camera tilt (3, -2) deg, card "
+                      "noise seeded by plane index; DLFC order chosen as calibrate(order="
+                      "'auto') does, order 3 for the other methods"],
+               data={"runs": records})
+    print(f"-> {out}")
 
 
 if __name__ == "__main__":

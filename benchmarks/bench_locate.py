@@ -21,6 +21,13 @@ Freed memory is kept for the next frame, as the command-line tool does
 Usage::
 
     python benchmarks/bench_locate.py [--seeds 1 2 3] [--skip-large]
+
+Run time (2 cores): part 1 about 3 min, part 2 about 3 min, once the rigs are cached; the
+first run calibrates them (a few minutes for 1.7 MP, many for 29 MP).
+
+Results: printed, and saved to ``benchmarks/results/locate.json`` by the complete run (both
+parts, seeds 1 2 3); ``--skip-large`` adds ``_skip-large`` and other seeds ``_seedsA-B``
+to the name (e.g. ``locate_skip-large_seeds1.json``).
 """
 
 from __future__ import annotations
@@ -34,12 +41,18 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from plenoptrack.calibration.fit import CalibrationFile
+from plenoptrack.calibration.file import CalibrationFile
 from plenoptrack.camera import Camera
+from plenoptrack.evaluate import (
+    clean_views,
+    score_particles,
+    simulated_calibration,
+    visible_views,
+)
 from plenoptrack.io import read_image, write_tiff
 from plenoptrack.lightfield import decode, perspective_views
 from plenoptrack.lightfield.decode import decode_white
-from plenoptrack.locate.perspective import LocateParams, locate
+from plenoptrack.locate import LocateParams, locate
 from plenoptrack.mla.grid import MicrolensGrid
 from plenoptrack.runtime import retain_freed_memory
 from plenoptrack.simulate import (
@@ -48,12 +61,6 @@ from plenoptrack.simulate import (
     render,
     seed_camera,
     small_camera,
-)
-from plenoptrack.simulate.experiment import (
-    clean_views,
-    score_particles,
-    simulated_calibration,
-    visible_views,
 )
 
 CACHE = Path(os.environ.get("PLENOPTRACK_BENCH_CACHE", "/tmp/plenoptrack_bench_locate"))
@@ -101,7 +108,7 @@ def _fmt(v: float, d: int = 4) -> str:
     return "nan" if not np.isfinite(v) else f"{v:.{d}f}"
 
 
-def part1(seeds: list[int]) -> None:
+def part1(seeds: list[int]) -> dict:
     cam, grid, cal, white = rig_1600()
     res = cam.resolution()
     dz, dx = res.dz_mm, res.dx_mm
@@ -114,6 +121,8 @@ def part1(seeds: list[int]) -> None:
     for cen in ("weighted", "binary"):
         locate(wimg, grid, cal, background=white, params=LocateParams(centroid=cen))
     densities = [("issue: 40 in the full field", 40, 0.5), ("sparse: 20 in 80 % of it", 20, 0.4)]
+    fig = {"width_px": cam.sensor.width_px, "height_px": cam.sensor.height_px, "dz_mm": dz,
+           "dx_mm": dx, "seeds": seeds, "cases": []}
     for label, n, frac in densities:
         vol = ((-frac * w, frac * w), (-frac * h, frac * h), (-8.0, 8.0))
         rows = {"weighted": [], "binary": []}
@@ -151,7 +160,7 @@ def part1(seeds: list[int]) -> None:
                                   "n_resolvable": int(resolvable.sum()),
                                   "n_matched": s.n_matched, "robust_sigma_z_mm": mad,
                                   "n_dz_outliers": int((np.abs(e) > 0.3).sum()),
-                                  "t_s": el, **{k: r.info[k] for k in STAGES},
+                                  "t_s": el, **{k: getattr(r.info, k) for k in STAGES},
                                   "sigma_xy_mm": float(np.hypot(s.summary["sigma_x_mm"],
                                                                 s.summary["sigma_y_mm"])
                                                        / np.sqrt(2))})
@@ -186,9 +195,13 @@ def part1(seeds: list[int]) -> None:
             stages = ", ".join(f"{k[2:-2]} {m[k]:.3f}" for k in STAGES)
             print(f"    locate {m['t_s']:.2f} s/frame (max {df['t_s'].max():.2f}; target <= 1 s)"
                   f"  [{stages}]")
+            fig["cases"].append({"density": label, "n": n, "centroid": cen,
+                                 "mean": m.to_dict(), "max_t_s": df["t_s"].max(),
+                                 "frames": rr})
+    return fig
 
 
-def part2(seeds: list[int]) -> None:
+def part2(seeds: list[int]) -> dict:
     """The seed's sensor: 6600 x 4400, distortion + tilt, DLFC (cards at 4 rays/pixel)."""
     cam = _distorted(seed_camera())
     grid, cal, white = _cached_rig("rig6600", cam, 4)
@@ -200,6 +213,8 @@ def part2(seeds: list[int]) -> None:
     # one background for the sequence, decoded once (not timed; the same result as
     # passing the raw white image, which costs 0.1-0.4 s more per frame)
     bg = decode_white(white, grid, samples1d=LocateParams().samples1d)
+    fig = {"width_px": cam.sensor.width_px, "height_px": cam.sensor.height_px, "dz_mm": dz,
+           "dx_mm": dx, "method": cal.method, "order": cal.order, "frames": []}
     for n, rays in ((40, 16), (500, 4)):
         for seed in (seeds[:2] if n == 40 else seeds[:1]):
             truth = random_spheres(n, ((-0.45 * w, 0.45 * w), (-0.45 * h, 0.45 * h),
@@ -214,7 +229,7 @@ def part2(seeds: list[int]) -> None:
                 m = s.summary
                 e = s.errors["dz_mm"].to_numpy()
                 mad = 1.4826 * np.median(np.abs(e - np.median(e))) if len(e) else np.nan
-                stages = ", ".join(f"{k[2:-2]} {r.info[k]:.2f}" for k in STAGES)
+                stages = ", ".join(f"{k[2:-2]} {getattr(r.info, k):.2f}" for k in STAGES)
                 print(f"[{n} spheres, {rays} rays/px, seed {seed}, {cen}] yield {s.yield_:.3f}, "
                       f"ghosts {s.ghosts:.3f}, mean z {m['mean_dz_mm'] / dz:+.4f} dz, sigma z "
                       f"{m['sigma_z_mm'] / dz:.4f} dz (robust {mad / dz:.4f}), in-plane "
@@ -222,6 +237,11 @@ def part2(seeds: list[int]) -> None:
                       f"MAE {m['mae_diameter_mm'] / dx:.3f} dx")
                 print(f"    locate {el:.2f} s/frame (target <= {'5' if n == 500 else '-'} s)"
                       f"  [{stages}]")
+                fig["frames"].append({"n": n, "rays_per_pixel": rays, "seed": seed,
+                                      "centroid": cen, "yield": s.yield_, "ghosts": s.ghosts,
+                                      **m, "robust_sigma_z_mm": mad, "t_s": el,
+                                      **{k: getattr(r.info, k) for k in STAGES}})
+    return fig
 
 
 def main() -> None:
@@ -230,9 +250,87 @@ def main() -> None:
     ap.add_argument("--skip-large", action="store_true", help="skip the 29 MP timing")
     a = ap.parse_args()
     retain_freed_memory()
-    part1(a.seeds)
-    if not a.skip_large:
-        part2(a.seeds)
+    fig1 = part1(a.seeds)
+    fig2 = None if a.skip_large else part2(a.seeds)
+    _save(fig1, fig2, a.seeds)
+
+
+def _save(fig1: dict, fig2: dict | None, seeds: list[int]) -> None:
+    """Save the printed figures as ``benchmarks/results/locate[_skip-large][_seeds].json``."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from _results import rnd, save, sig, table, variant
+
+    stage_cols = [k[2:] for k in STAGES]  # "segment_s", ...
+    dz, dx = fig1["dz_mm"], fig1["dx_mm"]
+    acc, res, times = [], [], []
+    for c in fig1["cases"]:
+        m = c["mean"]
+        key = [c["density"], c["centroid"]]
+        acc.append(key + [len(c["frames"]), sig(m["yield"]), sig(m["yield_in_field"]),
+                          sig(m["yield_resolvable"]), sig(m["ghosts"]),
+                          sig(m["mean_dz_mm"] / dz, 2), sig(m["sigma_z_mm"] / dz),
+                          sig(m["robust_sigma_z_mm"] / dz), sig(m["sigma_x_mm"] / dx),
+                          sig(m["sigma_y_mm"] / dx), sig(m["mae_diameter_mm"] / dx),
+                          int(sum(f["n_dz_outliers"] for f in c["frames"])),
+                          int(sum(f["n_matched"] for f in c["frames"]))])
+        res.append(key + [sig(m["n_resolvable"]), sig(m["res_mean_dz_mm"] / dz, 2),
+                          sig(m["res_sigma_z_mm"] / dz), sig(m["res_robust_sigma_z_mm"] / dz),
+                          sig(m["res_sigma_x_mm"] / dx), sig(m["res_sigma_y_mm"] / dx),
+                          sig(m["res_mae_diameter_mm"] / dx)])
+        times.append(key + [rnd(m["t_s"], 2), rnd(c["max_t_s"], 2)]
+                     + [rnd(m[k]) for k in STAGES])
+    w, h = fig1["width_px"], fig1["height_px"]
+    tables = [
+        table(f"{w} x {h} rig: accuracy, mean over the frames (seeds "
+              f"{', '.join(map(str, seeds))})",
+              ["density", "centroid", "frames", "yield", "yield_in_field", "yield_resolvable",
+               "ghosts", "mean_z_dz", "sigma_z_dz", "robust_sigma_z_dz", "sigma_x_dx",
+               "sigma_y_dx", "diameter_mae_dx", "dz_outliers", "matched"], acc),
+        table(f"{w} x {h} rig: accuracy over the resolvable spheres",
+              ["density", "centroid", "resolvable", "mean_z_dz", "sigma_z_dz",
+               "robust_sigma_z_dz", "sigma_x_dx", "sigma_y_dx", "diameter_mae_dx"], res),
+        table(f"{w} x {h} rig: locate seconds per frame (mean, max) and per stage (mean)",
+              ["density", "centroid", "seconds", "max_seconds", *stage_cols], times)]
+    notes = [f"{w} x {h} rig: small_camera, k1 0.05, tilt {TILT} deg, DLFC from 11 cards "
+             f"z -10 .. 10 mm; dz {dz:.3f} mm, dx {dx:.4f} mm; backlit spheres 0.5-1 mm, "
+             "|z| <= 8 mm, 16 rays per pixel, frames seeded 100 + seed; the background is "
+             "the raw white image",
+             "in the field: >= 10 views hold the whole image; resolvable: in the field and "
+             ">= 10 views where the image touches no other sphere's; robust sigma = "
+             "1.4826 MAD; dz_outliers: matched spheres with |dz| > 0.3 mm (all frames)"]
+    if fig2 is not None:
+        dz2, dx2 = fig2["dz_mm"], fig2["dx_mm"]
+        w2, h2 = fig2["width_px"], fig2["height_px"]
+        key2 = [[f["n"], f["rays_per_pixel"], f["seed"], f["centroid"]] for f in fig2["frames"]]
+        tables += [
+            table(f"{w2} x {h2} rig: accuracy per frame",
+                  ["spheres", "rays_per_pixel", "seed", "centroid", "yield", "ghosts",
+                   "mean_z_dz", "sigma_z_dz", "robust_sigma_z_dz", "sigma_x_dx", "sigma_y_dx",
+                   "diameter_mae_dx"],
+                  [k + [sig(f["yield"]), sig(f["ghosts"]), sig(f["mean_dz_mm"] / dz2, 2),
+                        sig(f["sigma_z_mm"] / dz2), sig(f["robust_sigma_z_mm"] / dz2),
+                        sig(f["sigma_x_mm"] / dx2), sig(f["sigma_y_mm"] / dx2),
+                        sig(f["mae_diameter_mm"] / dx2)] for k, f in zip(key2, fig2["frames"],
+                                                                          strict=True)]),
+            table(f"{w2} x {h2} rig: seconds per frame (decoding + location) and per stage",
+                  ["spheres", "rays_per_pixel", "seed", "centroid", "seconds", *stage_cols],
+                  [k + [rnd(f["t_s"], 2)] + [rnd(f[s], 2) for s in STAGES]
+                   for k, f in zip(key2, fig2["frames"], strict=True)])]
+        notes.append(f"{w2} x {h2} rig: seed_camera, same distortion and tilt, "
+                     f"{fig2['method']} order {fig2['order']}; dz {dz2:.3f} mm, dx "
+                     f"{dx2:.4f} mm; spheres over 90 % of the field, frames seeded 200 + seed; "
+                     "the background decoded once (decode_white, not timed)")
+    notes.append("freed memory kept for the next frame (retain_freed_memory), as the CLI")
+    out = save("locate",
+               variant=variant(None if fig2 is not None else "skip-large",
+                               None if list(seeds) == [1, 2, 3]
+                               else "seeds" + "-".join(map(str, seeds))),
+               title="Depth from perspective: particle location on simulated rigs",
+               script="benchmarks/bench_locate.py", tables=tables, notes=notes,
+               data={"part1": fig1, "part2": fig2})
+    print(f"-> {out}")
 
 
 if __name__ == "__main__":

@@ -20,6 +20,12 @@ centroid mode: the yield over the spheres in the field (>= 10 views hold the who
 Usage::
 
     python benchmarks/bench_locate_rigs.py [--n 12 25] [--rigs hex-rot2 rect-M0.35]
+
+Run time (2 cores): about 2 min per rig (calibration included; nothing is cached).
+
+Results: printed, and saved to ``benchmarks/results/locate_rigs.json`` by the complete run
+(every rig, ``--n 12 25``); a subset of the rigs or other counts adds them to the name
+(e.g. ``locate_rigs_hex-rot2_n12.json``).
 """
 
 from __future__ import annotations
@@ -31,11 +37,11 @@ from dataclasses import replace
 
 import numpy as np
 
+from plenoptrack.evaluate import score_particles, simulated_calibration, visible_views
 from plenoptrack.lightfield import decode, perspective_views
-from plenoptrack.locate.perspective import LocateParams, locate
+from plenoptrack.locate import LocateParams, locate
 from plenoptrack.runtime import retain_freed_memory
 from plenoptrack.simulate import SphereField, random_spheres, small_camera
-from plenoptrack.simulate.experiment import score_particles, simulated_calibration, visible_views
 
 RIGS = ("hex-rot2", "hex-rot0.8", "rect-M0.35")
 
@@ -54,7 +60,7 @@ def make_rig(name: str):
                                  planes=9, spacing_mm=1.2, dot_diameter_mm=0.6), 12.0
 
 
-def run(name: str, counts: list[int]) -> None:
+def run(name: str, counts: list[int]) -> dict:
     t0 = time.perf_counter()
     rig, z_max = make_rig(name)
     cam = rig.camera
@@ -64,6 +70,9 @@ def run(name: str, counts: list[int]) -> None:
     h = cam.sensor.height_px * cam.sensor.pixel_pitch_mm / abs(mag)
     print(f"\n== {name}: {cam.sensor.width_px} x {cam.sensor.height_px}, M {mag}, dz "
           f"{dz:.2f} mm (calibrated in {time.perf_counter() - t0:.0f} s) ==")
+    fig = {"rig": name, "width_px": cam.sensor.width_px, "height_px": cam.sensor.height_px,
+           "magnification": mag, "dz_mm": dz, "z_max_mm": z_max,
+           "calibration_s": time.perf_counter() - t0, "cases": []}
     for n in counts:
         rows = {c: [] for c in ("weighted", "binary")}
         for seed in (1, 2, 3, 4):
@@ -85,6 +94,10 @@ def run(name: str, counts: list[int]) -> None:
             print(f"[{n} spheres, {cen}] in-field yield {a[:, 0].sum():.0f}/{a[:, 1].sum():.0f}"
                   f" = {a[:, 0].sum() / a[:, 1].sum():.3f}, ghosts {a[:, 2].mean():.3f}, "
                   f"mean z {np.nanmean(a[:, 3]):+.4f} dz, sigma z {np.nanmean(a[:, 4]):.4f} dz")
+            fig["cases"].append({"n": n, "centroid": cen, "frames": [
+                dict(zip(("matched_in_field", "in_field", "ghosts", "mean_z_dz", "sigma_z_dz"),
+                         f, strict=True)) for f in rr]})
+    return fig
 
 
 def main() -> None:
@@ -94,8 +107,48 @@ def main() -> None:
     a = ap.parse_args()
     retain_freed_memory()
     warnings.filterwarnings("ignore", message=".*assigned to no particle")
-    for name in a.rigs:
-        run(name, a.n)
+    figs = [run(name, a.n) for name in a.rigs]
+    _save(figs, a.rigs, a.n)
+
+
+def _save(figs: list[dict], rigs: list[str], counts: list[int]) -> None:
+    """Save the printed figures as ``benchmarks/results/locate_rigs[_RIGS][_nN].json``."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from _results import save, sig, table, variant
+
+    rows = []
+    for f in figs:
+        for c in f["cases"]:
+            a = np.array([[r[k] for k in ("matched_in_field", "in_field", "ghosts",
+                                          "mean_z_dz", "sigma_z_dz")] for r in c["frames"]],
+                         dtype=float)
+            rows.append([f["rig"], c["n"], c["centroid"], len(a), int(a[:, 0].sum()),
+                         int(a[:, 1].sum()), sig(a[:, 0].sum() / a[:, 1].sum()),
+                         sig(a[:, 2].mean()), sig(np.nanmean(a[:, 3]), 2),
+                         sig(np.nanmean(a[:, 4]))])
+    out = save("locate_rigs",
+               variant=variant(None if set(rigs) == set(RIGS) else "-".join(rigs),
+                               None if list(counts) == [12, 25]
+                               else "n" + "-".join(map(str, counts))),
+               title="Particle location on other rigs (800 x 600 px)",
+               script="benchmarks/bench_locate_rigs.py",
+               tables=[table("Yield over the spheres in the field (>= 10 views hold the whole "
+                             "image), ghosts, mean and sigma z over the frames",
+                             ["rig", "spheres", "centroid", "frames", "found_in_field",
+                              "in_field", "yield_in_field", "ghosts", "mean_z_dz",
+                              "sigma_z_dz"], rows)],
+               notes=["rigs: " + "; ".join(
+                   f"{f['rig']} M {f['magnification']}, dz {f['dz_mm']:.2f} mm, spheres "
+                   f"|z| <= {f['z_max_mm']:.0f} mm (calibrated in {f['calibration_s']:.0f} s)"
+                   for f in figs),
+                      "each rig calibrated from its own white image and 9 cards "
+                      "(simulated_calibration); backlit spheres 0.5-1 mm over 90 % of the "
+                      "field, frames seeded 1-4 (renders 51-54), 16 rays per pixel"],
+               data={"rigs": figs})
+    print(f"-> {out}")
 
 
 if __name__ == "__main__":

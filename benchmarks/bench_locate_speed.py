@@ -25,6 +25,13 @@ the host, that alone made the same segmentation take 0.8 or 1.8 s).
 Usage::
 
     python benchmarks/bench_locate_speed.py [--reps 3] [--small] [--default-malloc]
+
+Run time (2 cores): about 1.5 min with 3 reps once the rig and frame are cached
+(``--small``: about 15 s).
+
+Results: printed, and saved to ``benchmarks/results/locate_speed.json``; ``--small`` adds
+``_small`` and ``--default-malloc`` ``_default-malloc`` to the name (e.g.
+``locate_speed_small.json``).
 """
 
 from __future__ import annotations
@@ -37,11 +44,11 @@ from pathlib import Path
 
 import numpy as np
 
-from plenoptrack.calibration.fit import CalibrationFile
+from plenoptrack.calibration.file import CalibrationFile
 from plenoptrack.io import read_image, write_tiff
 from plenoptrack.lightfield import perspective_views
 from plenoptrack.lightfield.decode import decode, decode_white
-from plenoptrack.locate.perspective import LocateParams, locate, locate_views
+from plenoptrack.locate import LocateParams, locate, locate_views
 from plenoptrack.mla.grid import MicrolensGrid
 from plenoptrack.runtime import retain_freed_memory
 
@@ -99,18 +106,23 @@ def main() -> None:
           f"{a.reps} timed calls per mode after one warm-up call; freed memory "
           f"{'retained (as the CLI)' if retained else 'returned (glibc defaults)'}")
     wf = decode_white(white, grid)  # precomputed once for the sequence figure
+    fig = {"width_px": img.shape[1], "height_px": img.shape[0], "method": cal.method,
+           "reps": a.reps, "retained": bool(retained), "modes": []}
     for cen in ("weighted", "binary"):
         params = LocateParams(centroid=cen)
         r = locate(img, grid, cal, background=white, params=params)  # warm-up
         times, n_p = [], len(r.particles)
+        calls = []
         for _ in range(a.reps):
             t = time.perf_counter()
             r = locate(img, grid, cal, background=white, params=params)
             el = time.perf_counter() - t
             times.append(el)
-            st = ", ".join(f"{k[2:-2]} {r.info[k]:.2f}" for k in STAGES)
-            print(f"[{cen}] locate {el:.2f} s  [decode + views {el - r.info['t_total_s']:.2f}, "
+            st = ", ".join(f"{k[2:-2]} {getattr(r.info, k):.2f}" for k in STAGES)
+            print(f"[{cen}] locate {el:.2f} s  [decode + views {el - r.info.t_total_s:.2f}, "
                   f"{st}]  {len(r.particles)} particles")
+            calls.append({"t_s": el, "decode_views_s": el - r.info.t_total_s,
+                          **{k: getattr(r.info, k) for k in STAGES}, "particles": len(r.particles)})
         seq = []
         for _ in range(a.reps):
             t = time.perf_counter()
@@ -122,6 +134,50 @@ def main() -> None:
         print(f"[{cen}] fastest locate {min(times):.2f} s/frame (target <= "
               f"{'1' if a.small else '5'} s); background decoded once: fastest "
               f"{min(seq):.2f} s/frame (same particles: {same})")
+        fig["modes"].append({"centroid": cen, "calls": calls, "background_once_s": seq,
+                             "same_particles": bool(same), "particles": n_p})
+    _save(fig, a.small, a.default_malloc)
+
+
+def _save(fig: dict, small: bool, default_malloc: bool) -> None:
+    """Save the printed figures as ``benchmarks/results/locate_speed[_small]...json``."""
+    sys.path.insert(0, str(Path(__file__).parent))
+    from _results import rnd, save, table, variant
+
+    stage_cols = [k[2:] for k in STAGES]
+    speed, stages = [], []
+    for mode in fig["modes"]:
+        ts = [c["t_s"] for c in mode["calls"]]
+        fast = mode["calls"][int(np.argmin(ts))] if ts else None
+        speed.append([mode["centroid"], rnd(min(ts) if ts else None, 2),
+                      rnd(np.median(ts) if ts else None, 2), len(ts),
+                      rnd(min(mode["background_once_s"]) if ts else None, 2),
+                      mode["particles"], "yes" if mode["same_particles"] else "no"])
+        if fast is not None:
+            stages.append([mode["centroid"], rnd(fast["decode_views_s"], 2)]
+                          + [rnd(fast[k], 2) for k in STAGES])
+    w, h = fig["width_px"], fig["height_px"]
+    out = save("locate_speed",
+               variant=variant("small" if small else None,
+                               "default-malloc" if default_malloc else None),
+               title=f"Speed of locate on a {w} x {h} frame "
+                     f"({'40' if small else '500'} spheres)",
+               script="benchmarks/bench_locate_speed.py",
+               tables=[table(f"Seconds per frame over {fig['reps']} timed calls per mode after "
+                             "one warm-up call; background decoded once: decode + views + "
+                             "locate_views against a precomputed background",
+                             ["centroid", "fastest_s", "median_s", "calls",
+                              "background_once_fastest_s", "particles", "same_particles"],
+                             speed),
+                       table("Stages of the fastest call, seconds (decode_views: the time "
+                             "outside locate_views)", ["centroid", "decode_views_s",
+                                                       *stage_cols], stages)],
+               notes=[f"rig of bench_locate.py ({'1.7 MP' if small else '29 MP, part 2'}), "
+                      f"calibration {fig['method']}; frame cached under {CACHE}",
+                      "freed memory " + ("retained (retain_freed_memory, as the CLI)"
+                                         if fig["retained"] else "returned (glibc defaults)")],
+               data=fig)
+    print(f"-> {out}")
 
 
 if __name__ == "__main__":

@@ -5,7 +5,10 @@ micro-image pitch, rotated 0.3 deg, offset, photon + read noise, 16 bit), then p
 calibration time, memory and the RMS error of the model centres against the simulator's
 ground truth (``micro_image_centres``).
 
-Run: ``python benchmarks/bench_mla.py [--rays N]``.
+Run: ``python benchmarks/bench_mla.py [--rays N]`` (under a minute; ``--rays 1``: ~15 s).
+
+Results: printed, and saved to ``benchmarks/results/mla.json``; a run with other than the
+default 4 rays per pixel saves ``mla_raysN.json`` instead.
 """
 
 from __future__ import annotations
@@ -68,6 +71,47 @@ def main() -> None:
           f"(max {np.max(np.hypot(err[:, 0], err[:, 1])):.5f} px)")
     print(f"measured centre RMS     {np.sqrt(np.nanmean(np.sum(meas**2, 1))):.4f} px "
           f"(fit residual RMS {grid.meta['residual_rms_px']:.4f} px)")
+    _save(args.rays, img, t_render, t_cal, peak, rss, grid, inside, found, err, meas)
+
+
+def _save(rays, img, t_render, t_cal, peak, rss, grid, inside, found, err, meas) -> None:
+    """Save the printed figures as ``benchmarks/results/mla[_raysN].json``."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from _results import rnd, save, sig, table, variant
+
+    h, w = img.shape
+    model_rms = float(np.sqrt(np.mean(np.sum(err**2, 1))))
+    model_max = float(np.max(np.hypot(err[:, 0], err[:, 1])))
+    meas_rms = float(np.sqrt(np.nanmean(np.sum(meas**2, 1))))
+    speed = [[rnd(t_cal, 2), round(peak / 2**20), round(img.nbytes / 2**20), round(rss)]]
+    acc = [[grid.n_lenses, len(inside), len(inside - found), len(found - inside),
+            sig(model_rms), sig(model_max), sig(meas_rms),
+            sig(grid.meta["residual_rms_px"])]]
+    out = save("mla", variant=variant(f"rays{rays}" if rays != 4 else None),
+               title=f"Microlens-grid calibration of a {w} x {h} hexagonal white image",
+               script="benchmarks/bench_mla.py",
+               tables=[table("Calibration time (warm numba cache) and memory",
+                             ["seconds", "peak_numpy_mib", "image_mib", "max_rss_mib"], speed),
+                       table("Lenses and centres against the simulator's ground truth",
+                             ["lenses", "truth_inside", "missing", "false", "model_rms_px",
+                              "model_max_px", "measured_rms_px", "fit_residual_rms_px"], acc)],
+               notes=[f"white image rendered by the simulator: seed rig, {w} x {h} px, "
+                      f"{rays} rays per pixel, MLA rotated 0.3 deg and offset (0.0123, "
+                      "-0.0071) mm, photon + read noise, seed 1",
+                      f"fitted pitch {grid.pitch_px:.5f} px, rotation "
+                      f"{grid.rotation_deg:.5f} deg"],
+               data={"rays_per_pixel": rays, "render_s": t_render, "calibrate_s": t_cal,
+                     "peak_numpy_bytes": peak, "max_rss_mib": rss,
+                     "image_bytes": img.nbytes, "n_lenses": grid.n_lenses,
+                     "n_truth_inside": len(inside), "n_missing": len(inside - found),
+                     "n_false": len(found - inside), "pitch_px": grid.pitch_px,
+                     "rotation_deg": grid.rotation_deg, "model_rms_px": model_rms,
+                     "model_max_px": model_max, "measured_rms_px": meas_rms,
+                     "fit_residual_rms_px": grid.meta["residual_rms_px"]})
+    print(f"-> {out}")
 
 
 if __name__ == "__main__":

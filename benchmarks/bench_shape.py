@@ -9,7 +9,11 @@ no other sphere overlaps it (what the locator's ``used`` gives):
 
 Prints seconds (patch refocusing and segmentation separately, best of 3, warm numba
 cache) and the diameter error (mean, mean absolute) of both area estimators, overall and
-in depth bins. Run: ``python benchmarks/bench_shape.py [--quick]`` (quick: 40 only).
+in depth bins. Run: ``python benchmarks/bench_shape.py [--quick]`` (quick: 40 only, about
+20 s; both cases about 2 min).
+
+Results: printed, and saved to ``benchmarks/results/shape.json``; a ``--quick`` run saves
+``shape_quick.json`` instead.
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ import time
 import numpy as np
 import pandas as pd
 
-from plenoptrack.calibration.thinlens import ThinLensModel
+from plenoptrack.calibration.models.thinlens import ThinLensModel
 from plenoptrack.camera import ThinLens
 from plenoptrack.lightfield import decode, perspective_views
 from plenoptrack.locate import shape
@@ -82,6 +86,11 @@ def case(cam, n, box, seed):
           f"{views.n_views} views (simulation {t_sim:.1f} s), dx = {dx:.4f} mm, "
           f"median views used {np.median(used.sum(1)):.0f}")
     print(f"  refocused patches: {t_patch:.3f} s")
+    label = f"{n} spheres, {cam.sensor.width_px} x {cam.sensor.height_px}"
+    fig = {"case": label, "n": n, "width_px": cam.sensor.width_px,
+           "height_px": cam.sensor.height_px, "n_views": views.n_views, "seed": seed,
+           "simulation_s": t_sim, "dx_mm": dx, "median_views_used": np.median(used.sum(1)),
+           "refocus_patches_s": t_patch, "methods": {}}
     rows = []
     for meth in shape.METHODS:
         t, r = best(lambda m=meth: shape.measure_shapes(views, model, xyz, used, size_mm=size,
@@ -91,6 +100,10 @@ def case(cam, n, box, seed):
         print(f"  {meth:9s}: total {t:.3f} s; diameter error mean {np.mean(e[ok]):+.4f} mm, "
               f"MAE {np.mean(np.abs(e[ok])):.4f} mm (= {np.mean(np.abs(e[ok])) / dx:.3f} dx), "
               f"measured {ok.sum()}/{n}")
+        fig["methods"][meth] = {"seconds": t, "mean_error_mm": np.mean(e[ok]),
+                                "mae_mm": np.mean(np.abs(e[ok])),
+                                "mae_dx": np.mean(np.abs(e[ok])) / dx,
+                                "n_measured": int(ok.sum())}
         rows.append(pd.DataFrame({"method": meth, "z": xyz[:, 2], "err": e}))
     tab = pd.concat(rows)
     tab["z_bin"] = pd.cut(tab["z"], np.arange(-20, 21, 5))
@@ -98,15 +111,57 @@ def case(cam, n, box, seed):
     summary = pd.DataFrame({"mean_mm": g.mean(), "mae_mm": g.apply(lambda s: s.abs().mean()),
                             "n": g.count()})
     print(summary.round(4).to_string())
+    fig["depth_bins"] = [{"method": m, "z_bin_mm": str(b), "mean_mm": r["mean_mm"],
+                          "mae_mm": r["mae_mm"], "n": int(r["n"])}
+                         for (m, b), r in summary.iterrows()]
+    return fig
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="only the 40-particle case")
     args = ap.parse_args()
-    case(small_camera(), 40, ((-8, 8), (-5, 5), (-15, 15)), 1)
+    figs = [case(small_camera(), 40, ((-8, 8), (-5, 5), (-15, 15)), 1)]
     if not args.quick:
-        case(seed_camera(), 500, ((-33, 33), (-21, 21), (-15, 15)), 2)
+        figs.append(case(seed_camera(), 500, ((-33, 33), (-21, 21), (-15, 15)), 2))
+    _save(figs, args.quick)
+
+
+def _save(figs: list[dict], quick: bool) -> None:
+    """Save the printed figures as ``benchmarks/results/shape[_quick].json``."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from _results import rnd, save, sig, table
+
+    cases = [[f["case"], f["n_views"], f["median_views_used"], sig(f["dx_mm"], 4),
+              rnd(f["simulation_s"], 1), rnd(f["refocus_patches_s"])] for f in figs]
+    meths = [[f["case"], m, rnd(r["seconds"]), sig(r["mean_error_mm"]), sig(r["mae_mm"]),
+              sig(r["mae_dx"]), r["n_measured"], f["n"]]
+             for f in figs for m, r in f["methods"].items()]
+    bins = [[f["case"], b["method"], b["z_bin_mm"], sig(b["mean_mm"]), sig(b["mae_mm"]), b["n"]]
+            for f in figs for b in f["depth_bins"]]
+    out = save("shape", variant="quick" if quick else None,
+               title="In-plane size and shape of simulated spheres",
+               script="benchmarks/bench_shape.py",
+               tables=[table("Cases; patch refocusing time (best of 3, warm numba cache)",
+                             ["case", "views", "median_views_used", "dx_mm", "simulation_s",
+                              "refocus_patches_s"], cases),
+                       table("Diameter error per area estimator; total time of measure_shapes "
+                             "(best of 3)", ["case", "method", "seconds", "mean_error_mm",
+                                             "mae_mm", "mae_dx", "measured", "particles"],
+                             meths),
+                       table("Diameter error in depth bins", ["case", "method", "z_bin_mm",
+                                                              "mean_error_mm", "mae_mm", "n"],
+                             bins)],
+               notes=["backlit spheres 0.5-1 mm (min separation 0.2 mm), 16 rays per pixel, "
+                      "with noise; identity-pose thin lens (F 105 mm, M -0.5), true "
+                      "positions, per particle the views where no other sphere's disc comes "
+                      "within half a view step",
+                      "cases: " + "; ".join(f"{f['case']} (seed {f['seed']})" for f in figs)],
+               data={"cases": figs})
+    print(f"-> {out}")
 
 
 if __name__ == "__main__":

@@ -6,7 +6,11 @@ Usage::
     python benchmarks/bench_simulate.py --full     # + seed_camera 6600 x 4400 px, 500 spheres
 
 Prints wall-clock seconds per render (after a warm-up that compiles/loads the numba
-kernels) and the process's peak resident memory.
+kernels) and the process's peak resident memory. About 15 s; ``--full`` about 1 min.
+
+Results: printed, and saved to ``benchmarks/results/simulate.json`` by a ``--full`` run;
+a run without ``--full`` saves ``simulate_small.json`` instead, and one with other than 64
+rays per pixel adds ``_raysN`` to the name (e.g. ``simulate_small_rays16.json``).
 """
 
 from __future__ import annotations
@@ -27,6 +31,9 @@ from plenoptrack.simulate import (
     small_camera,
 )
 
+#: One row per render: scene, width px, height px, rays/px, seconds, Mray/s, peak RSS MB.
+ROWS: list[list] = []
+
 
 def peak_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
@@ -46,6 +53,9 @@ def bench(name, cam, scene, **kw):
     print(f"{name:<42s} {w}x{h} px  {kw.get('rays_per_pixel', 64):>3d} rays/px  "
           f"{dt:7.2f} s  ({w * h * kw.get('rays_per_pixel', 64) / dt / 1e6:6.1f} Mray/s)  "
           f"peak RSS {peak_mb():7.0f} MB", flush=True)
+    rays = kw.get("rays_per_pixel", 64)
+    ROWS.append([name, w, h, rays, round(dt, 2), round(w * h * rays / dt / 1e6, 1),
+                 round(peak_mb())])
     return dt
 
 
@@ -58,7 +68,8 @@ def main() -> None:
     t0 = time.perf_counter()
     render(small_camera(width_px=64, height_px=48), [White(), SphereField(
         spheres_for(small_camera(width_px=64, height_px=48), 2))], noise=False)
-    print(f"warm-up (compile or load cached kernels): {time.perf_counter() - t0:.2f} s")
+    t_warm = time.perf_counter() - t0
+    print(f"warm-up (compile or load cached kernels): {t_warm:.2f} s")
     cam = small_camera()
     bench("white, small_camera", cam, White(), rays_per_pixel=args.rays)
     bench("40 backlit spheres, small_camera", cam, SphereField(spheres_for(cam, 40)),
@@ -69,6 +80,32 @@ def main() -> None:
         big = seed_camera()
         bench("500 backlit spheres, seed_camera", big, SphereField(spheres_for(big, 500)),
               rays_per_pixel=args.rays)
+    _save(args.full, args.rays, t_warm)
+
+
+def _save(full: bool, rays: int, t_warm: float) -> None:
+    """Save the printed figures as ``benchmarks/results/simulate[_small][_raysN].json``."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from _results import save, table, variant
+
+    out = save("simulate", variant=variant(None if full else "small",
+                                           f"rays{rays}" if rays != 64 else None),
+               title="Simulator: render time and memory", script="benchmarks/bench_simulate.py",
+               tables=[table(f"Wall-clock seconds per render, {rays} rays per pixel, warm "
+                             "numba cache; peak RSS of the process so far",
+                             ["scene", "width_px", "height_px", "rays_per_pixel", "seconds",
+                              "mray_per_s", "peak_rss_mb"], ROWS)],
+               notes=[f"numba threads: {numba.get_num_threads()}; spheres 0.5-1 mm over 90 % "
+                      "of the field and z -10 .. 10 mm (seed 1), photon + read noise",
+                      f"warm-up (compile or load cached kernels): {t_warm:.2f} s"],
+               data={"warm_up_s": t_warm, "numba_threads": numba.get_num_threads(),
+                     "renders": [dict(zip(["scene", "width_px", "height_px",
+                                           "rays_per_pixel", "seconds", "mray_per_s",
+                                           "peak_rss_mb"], r, strict=True)) for r in ROWS]})
+    print(f"-> {out}")
 
 
 if __name__ == "__main__":

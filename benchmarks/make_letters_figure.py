@@ -27,7 +27,7 @@ import numpy as np
 
 from plenoptrack.io import read_image
 from plenoptrack.lightfield import decode, perspective_views, refocus
-from plenoptrack.mla.calibrate import calibrate_white
+from plenoptrack.mla import calibrate_white
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data" / "cwi-letters-rect"

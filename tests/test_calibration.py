@@ -1,4 +1,4 @@
-"""Volumetric calibration pipeline (``calibration.fit``) against simulator ground truth.
+"""Volumetric calibration pipeline (``plenoptrack.calibration``) against simulator ground truth.
 
 Two simulated rigs, both with lens distortion and a tilted camera (issue 3, item 7):
 
@@ -30,11 +30,10 @@ import pandas as pd
 import pytest
 from scipy.spatial import cKDTree
 
-from plenoptrack.calibration.fit import (
-    METHOD_NAMES,
+from plenoptrack.calibration import (
+    CalibratedSampler,
     CalibrationFile,
     TargetImage,
-    _apply_dot_tables,
     calibrate,
     diagnose,
     dot_table,
@@ -43,15 +42,16 @@ from plenoptrack.calibration.fit import (
     read_manifest,
     reconcile_planes,
     write_report,
-    z_from_filename,
 )
-from plenoptrack.calibration.sampler import CalibratedSampler
+from plenoptrack.calibration.manifest import z_from_filename
+from plenoptrack.calibration.measure import apply_dot_tables
+from plenoptrack.calibration.targets import detect_target, find_dots
 from plenoptrack.camera import Camera
+from plenoptrack.defaults import CALIBRATION_METHODS as METHOD_NAMES
 from plenoptrack.errors import PlenoptrackError
 from plenoptrack.io import write_tiff
 from plenoptrack.lightfield import decode, perspective_views, refocus
 from plenoptrack.simulate import DotCard, White, ideal_grid, render, small_camera
-from plenoptrack.targets import detect_target, find_dots
 
 RAYS = 16
 
@@ -387,7 +387,7 @@ def test_manifest_per_dot_table_replaces_xyz(tmp_path, rig_a):
     tgs = [TargetImage(t.path, t.z_mm) for t in rig_a.targets]
     tgs[k] = TargetImage(tgs[k].path, tgs[k].z_mm, tg.dots)
     before = rig_a.obs.copy()
-    out = _apply_dot_tables(rig_a.obs, tgs, 0.8)
+    out = apply_dot_tables(rig_a.obs, tgs, 0.8)
     pd.testing.assert_frame_equal(rig_a.obs, before)  # the input is not modified
     p = out[out.plane == k]
     assert set(zip(p.i, p.j, strict=True)) <= set(zip(known.i, known.j, strict=True))
@@ -540,3 +540,49 @@ def test_calibrated_refocus_puts_dots_where_the_centre_view_sees_them(rig_a):
     print("dot centre / card level: calibrated", centre_level(img_c), "thin lens",
           centre_level(img_t))
     assert centre_level(img_c) < centre_level(img_t)
+
+
+# ----------------------------------------------------------------------------- registry
+
+
+def test_one_method_registry_over_the_method_names():
+    """The registry maps exactly the names of ``defaults.CALIBRATION_METHODS``, in their
+    order, to classes that carry that name; an unknown name is one clear error wherever
+    it enters (fitting, the whole calibration, a saved file)."""
+    from plenoptrack.calibration.models.registry import METHODS, model_class
+
+    assert tuple(METHODS) == METHOD_NAMES
+    assert all(cls.method == name for name, cls in METHODS.items())
+    assert all(model_class(name) is cls for name, cls in METHODS.items())
+    with pytest.raises(PlenoptrackError, match="unknown calibration method 'poly'; choose "
+                       "one of dlfc, vdw, thinlens"):
+        model_class("poly")
+    obs = pd.DataFrame({c: [0.0] for c in ("X_mm", "Y_mm", "Z_mm", "u_mm", "v_mm", "s_mm",
+                                           "t_mm")})
+    with pytest.raises(PlenoptrackError, match="unknown calibration method"):
+        fit_model(obs, "poly")
+    # the flags that replace comparisons of names
+    flags = {n: (c.needs_optics, c.needs_focal_stacks, c.has_order, c.auto_order,
+                 c.robust_refit) for n, c in METHODS.items()}
+    assert flags == {"dlfc": (False, False, True, True, True),
+                     "vdw": (True, True, True, False, False),
+                     "thinlens": (True, False, False, False, False)}
+
+
+def test_old_import_paths_of_the_calibration_stage_still_work():
+    """``plenoptrack.calibration.fit`` re-exports the names that moved out of it; the old
+    module paths answer with the new modules (``plenoptrack._moved``)."""
+    import importlib
+    import warnings
+
+    from plenoptrack.calibration import fit, measure, models
+
+    for name in fit.__all__:
+        assert hasattr(fit, name), name
+    assert fit.CalibrationFile is CalibrationFile and fit.measure_targets is measure_targets
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        old_vdw = importlib.import_module("plenoptrack.calibration.vdw")
+        old_targets = importlib.import_module("plenoptrack.targets")
+    assert old_vdw.VDW is models.VDW and old_vdw.measure_stack_dots is not None
+    assert old_targets.detect_target is detect_target is measure.detect_target

@@ -1,19 +1,34 @@
 """The command line repeats no library default: every ``locate`` option that sets a
-:class:`LocateParams` field has the field's default; shared defaults and method lists
-come from :mod:`plenoptrack.defaults`."""
+:class:`LocateParams` field has the field's name (through ``OPTION_OF``), default and
+help; errors that name a parameter are printed with its option; shared defaults and
+method lists come from :mod:`plenoptrack.defaults`; the command line starts without the
+numerical libraries."""
 
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
+import typing
 from dataclasses import fields
 
+import pytest
 import typer
+from _cli import fails
 
 from plenoptrack.cli import app
-from plenoptrack.locate.perspective import LocateParams
+from plenoptrack.cli.locate import OPTION_OF, cli_error, flag_of
+from plenoptrack.errors import ParameterError, PlenoptrackError
+from plenoptrack.locate.params import HELP, LocateParams
 
-#: CLI option name -> LocateParams field, where they differ
-RENAMED = {"z_lim": "z_lim_mm", "radii": "radii_mm", "threshold_window": "threshold_window_px"}
+#: LocateParams fields with no option (tuned constants of the pipeline's rules)
+NO_OPTION = {"add_radius_px", "max_rounds", "add_rms_factor", "depth_margin",
+             "min_deblended_fraction", "inconsistent_factor", "inconsistent_floor_px",
+             "ghost_fraction", "ghost_deblended_fraction", "duplicate_fraction",
+             "duplicate_floor_px", "duplicate_rms_factor"}
+#: locate options that set no LocateParams field (inputs, outputs, the method)
+NOT_PARAMS = {"raw", "mla", "calibration", "out", "method", "background", "dark", "camera",
+              "images_out", "plot"}
 
 
 def _command(*path: str):
@@ -31,28 +46,80 @@ def _same(a, b) -> bool:
     return a == b
 
 
-def test_locate_options_have_the_library_defaults():
+def test_locate_options_have_the_library_names_defaults_and_help():
     opts = {p.name: p for p in _command("locate").params}
     defaults = LocateParams()
-    checked = 0
-    for f in fields(LocateParams):
-        name = next((k for k, v in RENAMED.items() if v == f.name), f.name)
-        if name not in opts:
-            continue  # internal parameters (add_radius_px, max_rounds) have no option
-        default = opts[name].default
-        if isinstance(default, list):
-            default = tuple(default)
-        assert _same(default, getattr(defaults, f.name)), (name, default)
-        checked += 1
-    assert checked >= 16
+    names = {f.name for f in fields(LocateParams)}
+    # every field is either an option or one of the listed internal parameters
+    assert set(OPTION_OF) | NO_OPTION == names and not set(OPTION_OF) & NO_OPTION
+    # every option is a field or one of the listed inputs / outputs
+    assert set(opts) == set(OPTION_OF.values()) | NOT_PARAMS
+    for field_name, option in OPTION_OF.items():
+        p = opts[option]
+        default = tuple(p.default) if isinstance(p.default, list) else p.default
+        assert _same(default, getattr(defaults, field_name)), (option, default)
+        assert p.help == HELP[field_name], option
+        assert flag_of(field_name) in p.opts, (field_name, p.opts)
+    assert set(HELP) == names and all(HELP.values())
 
 
-def test_method_list_and_samples_default_are_defined_once():
-    from plenoptrack.calibration.registry import METHODS
-    from plenoptrack.defaults import CALIBRATION_METHODS, DEFAULT_SAMPLES1D
+def test_method_lists_and_samples_default_are_defined_once():
+    from plenoptrack.calibration.models.registry import METHODS
+    from plenoptrack.defaults import (
+        CALIBRATION_METHODS,
+        CENTROID_METHODS,
+        DEFAULT_SAMPLES1D,
+        SIZE_METHODS,
+    )
+    from plenoptrack.locate import segment, shape
 
     assert set(METHODS) == set(CALIBRATION_METHODS)
     opts = {p.name: p.default for p in _command("locate").params}
     assert opts["samples1d"] == DEFAULT_SAMPLES1D == LocateParams().samples1d
     fit = {p.name: p.default for p in _command("calibrate", "fit").params}
     assert fit["samples1d"] == DEFAULT_SAMPLES1D and fit["method"] == CALIBRATION_METHODS[0]
+    # the stages' own lists agree with the shared ones the parameters are checked against
+    assert tuple(shape.METHODS) == SIZE_METHODS and shape.DEFAULT_METHOD == SIZE_METHODS[0]
+    assert set(typing.get_args(segment.Centroid)) == set(CENTROID_METHODS)
+    assert LocateParams().centroid == CENTROID_METHODS[0]
+
+
+def test_parameter_errors_are_printed_with_their_option():
+    e = ParameterError("radii_mm", "must satisfy 0 <= MIN < MAX, got (2.0, 1.0)")
+    assert str(e) == "radii_mm must satisfy 0 <= MIN < MAX, got (2.0, 1.0)"
+    assert isinstance(e, PlenoptrackError)
+    assert str(cli_error(e)) == "--radii must satisfy 0 <= MIN < MAX, got (2.0, 1.0)"
+    assert str(cli_error(e, "raw.tif")) == ("raw.tif: --radii must satisfy 0 <= MIN < MAX, "
+                                            "got (2.0, 1.0)")
+    # a parameter without an option keeps its name; other errors pass unchanged
+    assert str(cli_error(ParameterError("ghost_fraction", "must lie in 0 .. 1, got 2"))) \
+        == "ghost_fraction must lie in 0 .. 1, got 2"
+    assert str(cli_error(PlenoptrackError("bad", "a.json"), "raw.tif")) == "a.json: bad"
+    assert flag_of("threshold_window_px") == "--threshold-window"
+    assert flag_of("split_merged") == "--split-merged"
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--eccentricity", "0.5", "0.2"], "--eccentricity must satisfy 0 <= MIN < MAX <= 1"),
+    (["--radii", "1", "0.5"], "--radii must satisfy 0 <= MIN < MAX"),
+    (["--threshold-window", "2"], "--threshold-window must be >= 3"),
+    (["--min-views", "1"], "--min-views must be >= 2"),
+    (["--f-number", "-2"], "--f-number must be positive"),
+    (["--centroid", "peak"], "--centroid must be one of weighted, binary"),
+    (["--size-method", "area"], "--size-method must be one of contrast, otsu"),
+    (["--z-lim", "3", "-3"], "--z-lim must satisfy MIN < MAX"),
+])
+def test_bad_option_values(tmp_path, capsys, args, message):
+    """Checked before any file is read: one line naming the option, exit code 2."""
+    line = fails(capsys, "locate", tmp_path / "raw.tif", "-m", tmp_path / "mla.json", "-c",
+                 tmp_path / "cal.json", "-o", tmp_path / "p.csv", *args, match=message)
+    assert line.startswith(f"error: {message}"), line
+
+
+def test_the_command_line_starts_without_numerical_libraries():
+    code = ("import sys, plenoptrack.cli, plenoptrack.cli.locate, plenoptrack.locate.params; "
+            "print(sorted(m for m in ('numpy', 'pandas', 'numba', 'scipy') "
+            "if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True).stdout.strip()
+    assert out == "[]", out

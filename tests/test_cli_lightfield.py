@@ -40,8 +40,8 @@ Z_POINT = -10.0  # mm from the nominal focal plane
 def rig(tmp_path_factory):
     """Folder with white.tif, raw.tif (point at Z_POINT), mla.json (no camera), cam.toml
     and cal.json (a thin-lens calibration, identity pose, carrying the camera)."""
-    from plenoptrack.calibration.fit import CalibrationFile
-    from plenoptrack.calibration.thinlens import ThinLensModel
+    from plenoptrack.calibration.file import CalibrationFile
+    from plenoptrack.calibration.models.thinlens import ThinLensModel
     from plenoptrack.simulate import PointSource, White, render, small_camera
 
     d = tmp_path_factory.mktemp("lf_optics")

@@ -1,8 +1,9 @@
-"""Shifted-plane k-means clustering (seed Table 13) against ground truth.
+"""Shifted-plane k-means clustering (Hall (2019) Table 13) against ground truth.
 
 Two kinds of input: particle images found by :func:`find_particle_images` in simulated
-backlit sphere fields (800 x 600 px rig, seed optics, undistorted), and synthetic tables
-of exact thin-lens projections plus centroid noise (no segmentation effects).
+backlit sphere fields (800 x 600 px rig, the optics of Hall (2019), undistorted), and
+synthetic tables of exact thin-lens projections plus centroid noise (no segmentation
+effects).
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from plenoptrack.locate.cluster import (
     project_to_plane,
     size_thresholds,
 )
-from plenoptrack.segment import find_particle_images
+from plenoptrack.locate.segment import find_particle_images
 from plenoptrack.simulate import (
     SphereField,
     random_spheres,
@@ -45,12 +46,13 @@ def rig(ideal_rig_800x600):
 
 def simulate(rig, table, seed):
     """Particle images of a rendered field and the true sphere of each (-1: none or
-    ambiguous, i.e. another sphere's image is within 4 px)."""
+    ambiguous, i.e. another sphere's image is within 4 px). The segmentation of Hall
+    (2019) (no splitting of merged regions): the clustering alone is under test."""
     cam, g, white = rig
     r = render(cam, SphereField(table, backlit=True), rays_per_pixel=16, noise=True, seed=seed)
     views = perspective_views(decode(r.image, g, white=white))
     truth = r.truth["spheres"]
-    df = find_particle_images(views)
+    df = find_particle_images(views, split_merged=False)
     uv = views.uv_mm  # effective aperture points (checked in tests/test_segment.py)
     tid = np.full(len(df), -1)
     for m in range(views.n_views):
@@ -358,12 +360,12 @@ def test_lloyd_empty_centres_relocated_as_sklearn(monkeypatch):
 def test_lloyd_pairwise_sum_is_numpys():
     """The convergence test sums the squared centre shifts as NumPy does (pairwise): the
     same float64 to the last bit for every length."""
-    from plenoptrack.locate._cluster_kernels import _pairwise_sum
+    from plenoptrack.locate._cluster_kernels import pairwise_sum
 
     rng = np.random.default_rng(2)
     for n in [*range(0, 270), 511, 512, 513, 1000, 1024, 4099, 100003]:
         a = rng.normal(size=n) * 10.0 ** rng.uniform(-8, 8, n)
-        assert _pairwise_sum(a) == a.sum(), n
+        assert pairwise_sum(a) == a.sum(), n
 
 
 def test_kmeans_restarts_as_sklearn():

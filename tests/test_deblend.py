@@ -16,7 +16,7 @@ import pytest
 from scipy.ndimage import gaussian_filter
 
 from plenoptrack.locate.deblend import deblend_candidates, deblend_regions, fit_discs
-from plenoptrack.segment import segment_views
+from plenoptrack.locate.segment import segment_views
 
 STEP_MM = 0.05  # microlens-plane size of a view pixel
 MM_PER_PX = 0.1  # object-space size of a view pixel

@@ -1,4 +1,4 @@
-"""Depth from perspective (:mod:`plenoptrack.locate.perspective`, issue 4) against ground truth.
+"""Depth from perspective (:mod:`plenoptrack.locate.pipeline`, issue 4) against ground truth.
 
 One small simulated rig (800 x 600 px, seed optics, radial distortion k1 = 0.05, tilt
 (3, -2) deg) is calibrated once per module the way a user would (white image -> microlens
@@ -19,12 +19,12 @@ import pytest
 from _scenes import sphere_lattice
 
 from plenoptrack.cli import main as cli_main
-from plenoptrack.errors import PlenoptrackError
+from plenoptrack.errors import ParameterError, PlenoptrackError
+from plenoptrack.evaluate import clean_views, score_particles, simulated_calibration
 from plenoptrack.io import read_table, write_tiff
 from plenoptrack.lightfield import decode, perspective_views
-from plenoptrack.locate.perspective import PARTICLE_COLUMNS, LocateParams, locate
+from plenoptrack.locate import PARTICLE_COLUMNS, LocateParams, locate
 from plenoptrack.simulate import SphereField, White, ideal_grid, small_camera
-from plenoptrack.simulate.experiment import clean_views, score_particles, simulated_calibration
 
 #: columns DESIGN.md requires of the particles table
 DESIGN_COLUMNS = ["x_mm", "y_mm", "z_mm", "diameter_mm", "area_mm2", "major_mm", "minor_mm",
@@ -240,7 +240,8 @@ def test_empty_scene(rig):
     res = locate(img, rig.grid, rig.calibration, background=rig.white)
     assert len(res.particles) == 0
     assert list(res.particles.columns) == PARTICLE_COLUMNS
-    assert res.info["n_particles"] == 0
+    assert res.info.n_particles == 0 and res.info.n_images == len(res.images)
+    assert res.info["n_particles"] == 0  # the dict-style reading of earlier releases
 
 
 # --------------------------------------------------------------------------- bad input
@@ -259,8 +260,9 @@ def test_calibration_of_another_grid(rig, frame):
 
 
 def test_z_lim_outside_calibration(rig, frame):
-    with pytest.raises(PlenoptrackError, match="calibrated depth range"):
+    with pytest.raises(ParameterError, match="^z_lim_mm .*calibrated depth range") as exc:
         locate(frame, rig.grid, rig.calibration, params=LocateParams(z_lim_mm=(-20.0, 20.0)))
+    assert exc.value.parameter == "z_lim_mm"
     # within the calibrated volume is accepted and restricts the search
     res = locate(frame, rig.grid, rig.calibration, background=rig.white,
                  params=LocateParams(z_lim_mm=(-3.0, 8.0)))
@@ -344,6 +346,8 @@ def test_cli_bad_input(files, case, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2
     assert len(err) == 1 and err[0].startswith("error: "), err
+    if case == "zlim":  # the library's parameter, named by its option
+        assert "--z-lim -30 .. 30 mm reaches outside the calibrated" in err[0], err
     assert not out.exists()
 
 

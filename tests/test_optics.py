@@ -22,9 +22,9 @@ from _scenes import sphere_lattice
 
 from plenoptrack.camera import Camera, choose_camera
 from plenoptrack.errors import PlenoptrackError
-from plenoptrack.locate.perspective import LocateParams, locate
+from plenoptrack.evaluate import score_particles, simulated_calibration
+from plenoptrack.locate import LocateParams, locate
 from plenoptrack.simulate import SphereField, small_camera
-from plenoptrack.simulate.experiment import score_particles, simulated_calibration
 
 SPACING = 0.8
 
@@ -80,8 +80,8 @@ def test_locate_optics_defaults_come_from_the_camera(rig50):
                       params=LocateParams(**kw))
 
     default = run_with()
-    assert default.info["optics"] == {"focal_length_mm": 50.0, "f_number": 2.8,
-                                      "magnification": -0.5}
+    assert default.info.optics == {"focal_length_mm": 50.0, "f_number": 2.8,
+                                   "magnification": -0.5}
     explicit = run_with(focal_length_mm=50.0, f_number=2.8, magnification=-0.5)
     pd.testing.assert_frame_equal(default.particles, explicit.particles)
     good = score_particles(default.particles, truth)

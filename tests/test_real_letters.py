@@ -24,7 +24,7 @@ from scipy import ndimage
 
 from plenoptrack.io import read_image
 from plenoptrack.lightfield import Views, decode, focal_stack, perspective_views, refocus
-from plenoptrack.mla.calibrate import calibrate_white
+from plenoptrack.mla import calibrate_white
 
 SAMPLES1D = 41
 #: letter region on the sensor (micro-image-centre px): right of the bright band at the

@@ -127,14 +127,12 @@ def test_precompile_reports_bad_entries_and_goes_on(monkeypatch):
 
     from plenoptrack import _precompile
 
-    monkeypatch.setitem(_precompile.KERNELS, "plenoptrack.segment:_offset_labels",
-                        [(types.int64,)])
-    monkeypatch.setitem(_precompile.KERNELS, "plenoptrack.segment:_no_such_kernel",
-                        [(types.int64,)])
-    rep = _precompile._compile_module(["plenoptrack.segment:_offset_labels",
-                                       "plenoptrack.segment:_no_such_kernel"])
-    assert [name for name, _ in rep.failed] == ["plenoptrack.segment:_offset_labels",
-                                               "plenoptrack.segment:_no_such_kernel"]
+    stale = "plenoptrack.locate._segment_kernels:offset_labels"  # wrong signature
+    gone = "plenoptrack.locate._segment_kernels:no_such_kernel"
+    monkeypatch.setitem(_precompile.KERNELS, stale, [(types.int64,)])
+    monkeypatch.setitem(_precompile.KERNELS, gone, [(types.int64,)])
+    rep = _precompile._compile_module([stale, gone])
+    assert [name for name, _ in rep.failed] == [stale, gone]
     assert "Signature mismatch" in rep.failed[0][1] and "AttributeError" in rep.failed[1][1]
     assert not rep.compiled and not rep.loaded
 

@@ -1,13 +1,14 @@
-"""Particle images per view (seed Table 12) against simulator ground truth.
+"""Particle images per view (Hall (2019) Table 12) against simulator ground truth.
 
-Rig: seed optics (M = -0.5, f = 105 mm, f/4, hexagonal 77 um MLA) on an 800 x 600 sensor,
-undistorted; backlit spheres 0.5-1 mm. Ground truth of a particle image: the sphere centre
-projected through the view's aperture point with ``ThinLens.object_to_lightfield``. The
-aperture point of a view is its *effective* one: a decoded sample integrates the pixel
-(box) and the bilinear sampling (tent) over the aperture, and for the outer views that
-footprint is cut by the aperture edge, which moves its centroid inwards by up to 2 mm
-(``views.uv_mm`` is the nominal pixel centre). With the nominal points the "errors" of the
-outer views grow with |z| (0.3 px at z = 10 mm), whatever the estimator.
+Rig: the optics of Hall (2019) (M = -0.5, f = 105 mm, f/4, hexagonal 77 um MLA) on an 800
+x 600 sensor, undistorted; backlit spheres 0.5-1 mm. Ground truth of a particle image: the
+sphere centre projected through the view's aperture point with
+``ThinLens.object_to_lightfield``. The aperture point of a view is its *effective* one: a
+decoded sample integrates the pixel (box) and the bilinear sampling (tent) over the
+aperture, and for the outer views that footprint is cut by the aperture edge, which moves
+its centroid inwards by up to 2 mm (``views.uv_mm`` is the nominal pixel centre). With the
+nominal points the "errors" of the outer views grow with |z| (0.3 px at z = 10 mm),
+whatever the estimator.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ from scipy.spatial import cKDTree
 from plenoptrack.camera import ThinLens
 from plenoptrack.errors import PlenoptrackError
 from plenoptrack.lightfield import Views, decode, perspective_views
-from plenoptrack.segment import COLUMNS, find_particle_images, label_views, region_moments
+from plenoptrack.locate.segment import COLUMNS, find_particle_images, label_views, region_moments
 from plenoptrack.simulate import SphereField, render
 from plenoptrack.simulate.geometry import Rig
 
@@ -96,7 +97,7 @@ def centroid_errors(views, cam, truth, df):
 
 
 def test_centroids_vs_truth(rig, isolated):
-    """Weighted centroids (the default) beat the binarised ones (the seed) against the
+    """Weighted centroids (the default) beat the binarised ones (Hall (2019)) against the
     thin-lens truth; measured RMS 0.104 vs 0.155 view px (0.0385 mm per view px on the
     microlens plane: 4.0 vs 6.0 um)."""
     cam = rig[0]
@@ -245,13 +246,13 @@ def test_region_kernels_match_scipy_skimage():
     p = region_moments(lab, n)
     for rp in regionprops(lab[2]):
         i = rp.label - 1
-        assert p["view"][i] == 2 and p["area_px"][i] == rp.area
-        assert np.allclose([p["row_binary"][i], p["col_binary"][i]], rp.centroid)
-        assert p["eccentricity"][i] == pytest.approx(rp.eccentricity, abs=1e-5)
+        assert p.view[i] == 2 and p.area_px[i] == rp.area
+        assert np.allclose([p.row_binary[i], p.col_binary[i]], rp.centroid)
+        assert p.eccentricity[i] == pytest.approx(rp.eccentricity, abs=1e-5)
         if rp.area > 3 and rp.eccentricity > 0.2:
             # skimage: angle between the row axis and the major axis, counter-clockwise
             # in (row, col); ours: from +col towards +row
-            ours = np.radians(p["orientation_deg"][i])
+            ours = np.radians(p.orientation_deg[i])
             ref_vec = (np.cos(rp.orientation), np.sin(rp.orientation))  # (row, col)
             assert abs(abs(np.sin(ours) * ref_vec[0] + np.cos(ours) * ref_vec[1]) - 1) < 1e-6
 
@@ -259,7 +260,7 @@ def test_region_kernels_match_scipy_skimage():
 def test_otsu_matches_skimage(isolated):
     from skimage.filters import threshold_otsu
 
-    from plenoptrack.segment import _otsu_per_view, flatten_views
+    from plenoptrack.locate.segment import _otsu_per_view, flatten_views
 
     views, _ = isolated
     sig = -flatten_views(views.images, 100)
@@ -271,7 +272,7 @@ def test_otsu_matches_skimage(isolated):
 
 def test_flatten_nan_aware():
     """Outside-MLA pixels do not bias the window mean."""
-    from plenoptrack.segment import flatten_views
+    from plenoptrack.locate.segment import flatten_views
 
     img = np.full((1, 40, 50), 2.0, dtype=np.float32)
     img[0, :, :10] = np.nan
@@ -281,10 +282,11 @@ def test_flatten_nan_aware():
 
 
 def test_split_merged_touching_images(rig):
-    """Two touching discs form one region; split_merged=True cuts it at the neck into
-    two images with their own centroids near the disc centres; single discs and an
-    ellipse (eccentricity 0.95) are not cut; False (default) is the seed's behaviour (one region,
-    here rejected by the eccentricity limit, or one centroid between the two)."""
+    """Two touching discs form one region; split_merged=True (the default) cuts it at
+    the neck into two images with their own centroids near the disc centres; single discs
+    and an ellipse (eccentricity 0.95) are not cut; False is the behaviour of Hall (2019)
+    (one region, here rejected by the eccentricity limit, or one centroid between the
+    two)."""
     objs = [(30, 30, 5, 5), (30, 38.5, 5, 5),      # pair, centres 8.5 px apart (r = 5)
             (80, 40, 4, 4), (86, 46, 4.5, 4.5),    # unequal diagonal pair, 8.5 px apart
             (30, 110, 5, 5),                        # single disc
@@ -299,10 +301,10 @@ def test_split_merged_touching_images(rig):
     assert sorted(k) == list(range(len(objs)))  # one image per object, no extra pieces
     assert d.max() < 0.8  # the cut leaves each piece's centroid near its disc centre
     # the pieces are round enough to pass the default eccentricity limit
-    df = find_particle_images(views, split_merged=True, **kw)
+    df = find_particle_images(views, **kw)
     assert len(df[df.view == 0]) == 5 and list(df.view) == sorted(df.view)
-    # seed behaviour: each pair is one region (centroid between the discs or rejected)
-    off = find_particle_images(views, eccentricity=(0.0, 1.0), **kw)
+    # Hall (2019): each pair is one region (centroid between the discs or rejected)
+    off = find_particle_images(views, eccentricity=(0.0, 1.0), split_merged=False, **kw)
     got = off[off.view == 0][["row", "col"]].to_numpy()
     assert len(got) == 4
     d, _ = cKDTree(truth).query(got)

@@ -8,7 +8,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from plenoptrack.calibration.thinlens import ThinLensModel
+from plenoptrack.calibration.models.thinlens import ThinLensModel
 from plenoptrack.camera import ThinLens
 from plenoptrack.errors import PlenoptrackError
 from plenoptrack.lightfield import decode, perspective_views

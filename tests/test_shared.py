@@ -32,3 +32,20 @@ def test_otsu_splits_a_bimodal_histogram_between_its_modes():
     assert 0.3 < t < 0.7  # in the empty gap between the modes (0.2, 0.8; width 0.05)
     assert otsu_from_histogram(counts, x) == pytest.approx(float(
         threshold_otsu(hist=(counts, x))))
+
+
+def test_otsu_of_values_equals_scikit_image():
+    """The dot detector's threshold: bit-identical to ``threshold_otsu`` of the values."""
+    from plenoptrack._shared import otsu
+
+    rng = np.random.default_rng(3)
+    for i in range(400):
+        n = int(rng.integers(2, 4000))
+        v = np.concatenate([rng.normal(0.0, 1.0, n),
+                            rng.normal(rng.uniform(1, 8), rng.uniform(0.1, 2), n // 3 + 1)])
+        if i % 5 == 0:
+            v = v.astype(np.float32)
+        if i % 7 == 0:
+            v = np.round(v)
+        assert otsu(v) == float(threshold_otsu(v))
+    assert otsu(np.full(10, 2.5)) == 2.5

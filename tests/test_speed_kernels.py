@@ -9,11 +9,12 @@ import warnings
 import numpy as np
 import pytest
 
-from plenoptrack.calibration import polynomial as poly_mod
-from plenoptrack.calibration.polynomial import Polynomial, exponents
+from plenoptrack.calibration.models import _polynomial_kernels as poly_kernels
+from plenoptrack.calibration.models import polynomial as poly_mod
+from plenoptrack.calibration.models.polynomial import Polynomial, exponents
 from plenoptrack.lightfield.decode import decode, decode_white
 from plenoptrack.locate.cluster import _kmeans
-from plenoptrack.segment import _robust_level
+from plenoptrack.locate.segment import _robust_level
 
 
 def _clustered(rng, n, k, spread, offset=100.0):
@@ -70,7 +71,7 @@ def test_polynomial_kernel_matches_generic(n_in, order):
         q = rng.uniform(-1, 1, (n, n_in))
         grp = rng.integers(0, 4, n)
         for nj in sorted({0, min(3, n_in), n_in}):
-            v0, j0 = poly_mod._eval_jac_generic(q, grp, red, exps, inv, nj)
+            v0, j0 = poly_kernels.eval_jac_generic(q, grp, red, exps, inv, nj)
             v1, j1 = poly_mod._eval_jac(q, grp, red, exps, inv, nj)
             assert v1.shape == v0.shape and j1.shape == j0.shape
             np.testing.assert_allclose(v1, v0, rtol=0, atol=1e-12)

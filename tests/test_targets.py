@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
+from plenoptrack.calibration.targets import associate_grid, detect_target, find_dots
 from plenoptrack.errors import PlenoptrackError
 from plenoptrack.lightfield import decode, perspective_views
 from plenoptrack.simulate import DotCard, White, ideal_grid, render, small_camera
-from plenoptrack.targets import associate_grid, detect_target, find_dots
 
 SPACING, DIAM = 0.8, 0.4
 

@@ -18,7 +18,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from plenoptrack.calibration import VDW, LightFieldModel, ThinLensModel
-from plenoptrack.calibration.vdw import measure_stack_dots
+from plenoptrack.calibration.measure_vdw import measure_stack_dots
 from plenoptrack.camera import ThinLens
 from plenoptrack.errors import PlenoptrackError
 from plenoptrack.lightfield import decode, perspective_views
@@ -36,7 +36,7 @@ def _camera(k1: float = 0.0):
 
 def _render_cards(cam, zs, *, seed0=0, dark=True):
     """Decoded views, the detect_target table and the truth dot table of each depth."""
-    from plenoptrack.targets import detect_target
+    from plenoptrack.calibration.targets import detect_target
 
     g = ideal_grid(cam)
     white = render(cam, White(), noise=False, rays_per_pixel=16).image

@@ -12,7 +12,10 @@ The package is organised by pipeline stage:
 See ``docs/conventions.md`` for units and coordinate frames.
 """
 
+from plenoptrack import _moved
 from plenoptrack.errors import PlenoptrackError
+
+_moved.install()  # old module paths of this release (``plenoptrack._moved.MOVED``)
 
 __version__ = "0.1.0"
 

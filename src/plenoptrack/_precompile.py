@@ -41,23 +41,24 @@ __all__ = ["CALLEES", "KERNELS", "UNLISTED", "PrecompileReport", "precompile",
 
 #: Kernels called only from other kernels, ``"module:function"``.
 CALLEES: frozenset[str] = frozenset({
-    "plenoptrack.calibration.polynomial:_chain_rows",
-    "plenoptrack.calibration.polynomial:_max_degree",
-    "plenoptrack.calibration.polynomial:_row_powers",
+    "plenoptrack._shared._regions_kernels:eccentricity",
+    "plenoptrack._shared._regions_kernels:principal_moments",
+    "plenoptrack.calibration.models._polynomial_kernels:chain_rows",
+    "plenoptrack.calibration.models._polynomial_kernels:max_degree",
+    "plenoptrack.calibration.models._polynomial_kernels:row_powers",
     "plenoptrack.lightfield.refocus:bilinear_acc",
-    "plenoptrack.locate._cluster_kernels:_block_sum",
-    "plenoptrack.locate._cluster_kernels:_e_step",
-    "plenoptrack.locate._cluster_kernels:_pairwise_sum",
-    "plenoptrack.locate.cluster:_sq_dist",
-    "plenoptrack.locate.deblend:_clamp1",
-    "plenoptrack.locate.deblend:_normal",
-    "plenoptrack.locate.deblend:_pixel",
-    "plenoptrack.locate.shape:_dilate_l1",
-    "plenoptrack.locate.shape:_otsu",
-    "plenoptrack.segment:_find",
-    "plenoptrack.segment:_find_root",
-    "plenoptrack.segment:_flatten_view",
-    "plenoptrack.segment:_nearest_in_row",
+    "plenoptrack.locate._cluster_kernels:block_sum",
+    "plenoptrack.locate._cluster_kernels:e_step",
+    "plenoptrack.locate._cluster_kernels:pairwise_sum",
+    "plenoptrack.locate._cluster_kernels:sq_dist",
+    "plenoptrack.locate._deblend_kernels:clamp1",
+    "plenoptrack.locate._deblend_kernels:normal",
+    "plenoptrack.locate._deblend_kernels:pixel",
+    "plenoptrack.locate._segment_kernels:flatten_view",
+    "plenoptrack.locate._segment_kernels:nearest_in_row",
+    "plenoptrack.locate._shape_kernels:dilate_l1",
+    "plenoptrack.locate._shape_kernels:otsu",
+    "plenoptrack.locate._shape_kernels:skimage_orientation",
     "plenoptrack.simulate.render:_mix",
     "plenoptrack.simulate.render:_nearest",
     "plenoptrack.simulate.render:_point_weight",
@@ -70,7 +71,7 @@ CALLEES: frozenset[str] = frozenset({
 #: divisors (the package's own tables always have them), and the refocusing through a
 #: non-affine sampler (its position arrays depend on the sampler).
 UNLISTED: frozenset[str] = frozenset({
-    "plenoptrack.calibration.polynomial:_eval_jac_generic",
+    "plenoptrack.calibration.models._polynomial_kernels:eval_jac_generic",
     "plenoptrack.lightfield.refocus:_accumulate_map",
 })
 
@@ -92,65 +93,72 @@ def _table() -> dict[str, list[tuple[Any, ...]]]:
         "plenoptrack.lightfield.views:_apply_weights": [
             (A(f4, 2), A(i8, 2), A(f8, 2), A(f4, 2)),
         ],
-        "plenoptrack.segment:_flatten_kernel": [(A(f4, 3), i8, A(f4, 3))],
-        "plenoptrack.segment:_histograms": [(A(f4, 3), i8, A(f8, 1), A(f8, 1), A(i8, 2))],
-        "plenoptrack.segment:_label_kernel": [(A(f4, 3), A(f4, 1), A(i4, 3), A(i8, 1))],
-        "plenoptrack.segment:_level_kernel": [(A(f4, 3), i8, A(f8, 1), A(f8, 1))],
-        "plenoptrack.segment:_moments_kernel": [
+        "plenoptrack.locate._segment_kernels:flatten_kernel": [(A(f4, 3), i8, A(f4, 3))],
+        "plenoptrack.locate._segment_kernels:histograms": [
+            (A(f4, 3), i8, A(f8, 1), A(f8, 1), A(i8, 2)),
+        ],
+        "plenoptrack.locate._segment_kernels:label_kernel": [
+            (A(f4, 3), A(f4, 1), A(i4, 3), A(i8, 1)),
+        ],
+        "plenoptrack.locate._segment_kernels:level_kernel": [(A(f4, 3), i8, A(f8, 1), A(f8, 1))],
+        "plenoptrack.locate._segment_kernels:moments_kernel": [
             (A(i4, 3), A(f4, 3), i8, A(i8, 1), A(i8, 1), A(f8, 1), A(f8, 1), A(f8, 1),
              A(f8, 1), A(f8, 1), A(i8, 2), A(f8, 1)),
         ],
-        "plenoptrack.segment:_offset_labels": [(A(i4, 3), A(i4, 1))],
-        "plenoptrack.segment:_region_pass": [
+        "plenoptrack.locate._segment_kernels:offset_labels": [(A(i4, 3), A(i4, 1))],
+        "plenoptrack.locate._segment_kernels:region_pass": [
             (A(i4, 3), A(f4, 3), A(i8, 1), A(i8, 1), A(i8, 2), i8, i8, A(f8, 1), A(b1, 1),
              A(f8, 1), A(f8, 1), A(f8, 1), A(f8, 1), A(f8, 1)),
         ],
-        "plenoptrack.segment:_relabel_pieces": [
+        "plenoptrack.locate._segment_kernels:relabel_pieces": [
             (A(i4, 3), A(i4, 3), A(i8, 1), A(i8, 1), A(i8, 2), A(i8, 1)),
         ],
-        "plenoptrack.segment:_split_kernel": [
+        "plenoptrack.locate._segment_kernels:split_kernel": [
             (A(i4, 3), A(i8, 1), A(i8, 1), A(i8, 2), f8, i8, A(i4, 3), A(i8, 1)),
         ],
-        "plenoptrack.locate.cluster:_kmeanspp_kernel": [
+        "plenoptrack._shared._regions_kernels:find_root": [(A(i8, 1), i8)],
+        "plenoptrack.locate._cluster_kernels:kmeanspp_kernel": [
             (A(f8, 2), A(f8, 1), i8, A(f8, 2), i8),
         ],
-        "plenoptrack.locate.cluster:_trim_clusters": [
+        "plenoptrack.locate._cluster_kernels:trim_clusters": [
             (A(f8, 1), A(f8, 1), A(i8, 1), A(i8, 1), f8, f8),
         ],
-        "plenoptrack.locate._cluster_kernels:_lloyd_kernel": [
+        "plenoptrack.locate._cluster_kernels:lloyd_kernel": [
             (A(f8, 2), A(f8, 2), A(f8, 2), A(f8, 1), A(i8, 1), A(i8, 1), A(f8, 1), i8, i8,
              f8, b1),
         ],
-        "plenoptrack.locate.deblend:_gather_kernel": [
+        "plenoptrack.locate._deblend_kernels:gather_kernel": [
             (A(i4, 3), A(f4, 3), A(f8, 1), A(i8, 1), A(i8, 1), A(i8, 2), A(i8, 1), i8,
              A(f8, 3), A(f8, 2), A(f8, 2), A(i8, 1)),
         ],
-        "plenoptrack.locate.deblend:_lm_kernel": [
+        "plenoptrack.locate._deblend_kernels:lm_kernel": [
             (A(f8, 3), A(f8, 2), A(f8, 2), A(i8, 1), A(i8, 1), A(f8, 2), i8, i8, A(f8, 1),
              A(f8, 1)),
         ],
-        "plenoptrack.locate.deblend:_residual_peak": [
+        "plenoptrack.locate._deblend_kernels:residual_peak": [
             (A(f8, 3), A(f8, 2), A(f8, 2), A(i8, 1), A(i8, 1), A(f8, 2), i8, A(f8, 2)),
         ],
-        "plenoptrack.locate.shape:_measure_kernel": [
+        "plenoptrack.locate._shape_kernels:measure_kernel": [
             (A(f8, 2), A(b1, 2), f8, b1, b1, i8, f8, f8, A(f8, 1)),
         ],
-        "plenoptrack.locate.shape:_patch_kernel": [
+        "plenoptrack.locate._shape_kernels:patch_kernel": [
             (A(f4, 3), A(i8, 2), A(i8, 1), A(f8, 3), A(f8, 3), A(i8, 1), A(i8, 1), f8,
              A(f4, 1)),
         ],
         # calibration models (locate triangulates with them, calibrate fit fits them)
-        "plenoptrack.calibration.polynomial:_chain_coef": [
+        "plenoptrack.calibration.models._polynomial_kernels:chain_coef": [
             (A(f8, 3), A(i8, 2), A(f8, 2), A(f8, 1), i8),
         ],
-        "plenoptrack.calibration.polynomial:_design": [(A(f8, 2), A(i8, 2))],
-        "plenoptrack.calibration.polynomial:_eval_chain_parallel": [
+        "plenoptrack.calibration.models._polynomial_kernels:design_matrix": [
+            (A(f8, 2), A(i8, 2)),
+        ],
+        "plenoptrack.calibration.models._polynomial_kernels:eval_chain_parallel": [
             (A(f8, 2), A(i8, 1), A(f8, 3), A(i8, 1), A(i8, 1)),
         ],
-        "plenoptrack.calibration.polynomial:_eval_chain_serial": [
+        "plenoptrack.calibration.models._polynomial_kernels:eval_chain_serial": [
             (A(f8, 2), A(i8, 1), A(f8, 3), A(i8, 1), A(i8, 1)),
         ],
-        "plenoptrack.targets:_weighted_centroids": [
+        "plenoptrack.calibration._targets_kernels:weighted_centroids": [
             (A(f8, 2), A(i8, 2), A(i8, 2), A(i8, 1), i8, b1, f8),
         ],
         # refocus / focal-stack (and the VDW calibration's focal stacks)
@@ -158,8 +166,8 @@ def _table() -> dict[str, list[tuple[Any, ...]]]:
             (A(f4, 3), A(f8, 1), f8, A(f8, 1), A(f8, 1), f8, A(f4, 2)),
         ],
         # mla calibrate
-        "plenoptrack.mla.calibrate:_disc_means": [(A(f4, 2), A(f8, 1), A(f8, 1), f8)],
-        "plenoptrack.mla.calibrate:_refine_centroids": [
+        "plenoptrack.mla._centroid_kernels:disc_means": [(A(f4, 2), A(f8, 1), A(f8, 1), f8)],
+        "plenoptrack.mla._centroid_kernels:refine_centroids": [
             (A(f4, 2), A(f8, 1), A(f8, 1), A(f4, 1), f8, i8, f8, f8),
         ],
         # simulate
@@ -256,7 +264,7 @@ def precompile(*, jobs: int | None = None, modules: Iterable[str] | None = None,
         Worker processes compiling modules side by side (default: the number of CPUs,
         at most 4; 1 compiles in this process).
     modules : iterable of str, optional
-        Only the kernels of these modules (e.g. ``["plenoptrack.segment"]``).
+        Only the kernels of these modules (e.g. ``["plenoptrack.locate._segment_kernels"]``).
     progress : callable, optional
         Called with a line per finished module.
 

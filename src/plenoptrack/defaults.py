@@ -10,3 +10,11 @@ DEFAULT_SAMPLES1D = 11
 
 #: Volumetric calibration methods (``calibrate fit --method``), the default first.
 CALIBRATION_METHODS = ("dlfc", "vdw", "thinlens")
+
+#: Particle-image centroids (``locate --centroid``), the default first: the weighted
+#: centroid, and the binarised region centroid of Hall (2019).
+CENTROID_METHODS = ("weighted", "binary")
+
+#: In-plane area estimators (``locate --size-method``), the default first: the integrated
+#: contrast, and the Otsu area of Hall (2019).
+SIZE_METHODS = ("contrast", "otsu")

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from plenoptrack.calibration.model import LightFieldModel
+from plenoptrack.calibration.models.base import LightFieldModel
 from plenoptrack.errors import PlenoptrackError
 from plenoptrack.io import atomic_path
 from plenoptrack.lightfield.views import Views
@@ -35,7 +35,7 @@ CMAP = "coolwarm"  # blue near the camera (small z), red far, as Hall (2019) Fig
 
 def _default_model(views: Views) -> LightFieldModel:
     """Identity-pose thin lens from the views' camera (target frame = camera frame)."""
-    from plenoptrack.calibration.thinlens import ThinLensModel
+    from plenoptrack.calibration.models.thinlens import ThinLensModel
 
     optics = views.require_camera().optics
     vol = np.array([[-10.0, 10.0], [-10.0, 10.0], [-20.0, 20.0]])

@@ -91,7 +91,7 @@ def precompile(*, jobs: int | None = None, modules: Iterable[str] | None = None,
     jobs : int, optional
         Worker processes compiling side by side (default: the CPU count, at most 4).
     modules : iterable of str, optional
-        Only the kernels of these modules, e.g. ``["plenoptrack.segment"]``.
+        Only the kernels of these modules, e.g. ``["plenoptrack.locate.segment"]``.
     progress : callable, optional
         Called with one line per module done.
 

@@ -1,5 +1,5 @@
 """Helpers used by several pipeline stages (image thresholds, ...)."""
 
-from plenoptrack._shared.threshold import otsu_from_histogram
+from plenoptrack._shared.threshold import otsu, otsu_from_histogram
 
-__all__ = ["otsu_from_histogram"]
+__all__ = ["otsu", "otsu_from_histogram"]

@@ -54,3 +54,35 @@ def otsu_from_histogram(counts: np.ndarray, centres: np.ndarray) -> float:
     m_hi = (np.cumsum((c * x)[::-1]) / w_hi[::-1])[::-1]
     between = w_lo[:-1] * w_hi[1:] * (m_lo[:-1] - m_hi[1:]) ** 2
     return float(x[int(np.argmax(between))])
+
+
+def otsu(values: np.ndarray, nbins: int = 256) -> float:
+    """Otsu's threshold of floating-point values, as ``skimage.filters.threshold_otsu``.
+
+    The values are binned into ``nbins`` equal bins between their minimum and maximum
+    (``numpy.histogram``, bin centres half-way between the edges) and the histogram is
+    thresholded by :func:`otsu_from_histogram`; values that are all equal give that value.
+
+    Parameters
+    ----------
+    values : ndarray of float
+        The values to split (any shape; NaN not allowed).
+    nbins : int
+        Number of histogram bins.
+
+    Returns
+    -------
+    float
+        The threshold: values above it are one class.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> otsu(np.array([0.1, 0.2, 0.15, 0.9, 1.0, 0.95])) < 0.9
+    True
+    """
+    v = np.asarray(values).reshape(-1)
+    if np.all(v == v[0]):
+        return float(v[0])
+    counts, edges = np.histogram(v, bins=nbins, range=(v.min(), v.max()))
+    return otsu_from_histogram(counts, (edges[:-1] + edges[1:]) / 2.0)

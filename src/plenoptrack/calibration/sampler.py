@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from plenoptrack.calibration.model import LightFieldModel
+from plenoptrack.calibration.models.base import LightFieldModel
 from plenoptrack.errors import PlenoptrackError
 
 __all__ = ["CalibratedSampler"]

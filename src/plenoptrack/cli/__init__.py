@@ -15,6 +15,8 @@ import typer
 
 from plenoptrack.errors import PlenoptrackError
 
+__all__ = ["app", "main"]
+
 app = typer.Typer(
     name="plenoptrack",
     help="Calibrated 3D particle measurements from a single unfocused plenoptic camera.",

@@ -22,7 +22,7 @@ if TYPE_CHECKING:  # heavy modules are imported where they are used (start-up ti
     import numpy as np
     import pandas as pd
 
-    from plenoptrack.calibration.fit import CalibrationFile
+    from plenoptrack.calibration.file import CalibrationFile
 
 
 app = typer.Typer(help="Volumetric calibration (thin lens, VDW, DLFC) from dot-card images.",
@@ -59,7 +59,7 @@ def fit_cmd(
     mla: MlaOpt,
     spacing_mm: Annotated[float, typer.Option("--spacing-mm", help="Dot spacing, mm.")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Calibration JSON to write.")],
-    method: Annotated[str, typer.Option(help="dlfc | vdw | thinlens.")] = "dlfc",
+    method: Annotated[str, typer.Option(help=" | ".join(METHOD_NAMES) + ".")] = METHOD_NAMES[0],
     order: Annotated[str, typer.Option(
         help="Polynomial order (DLFC/VDW), 1-4, or auto: the seed's 3, or 4 when it is "
         "better on held-out planes (DLFC, >= 7 planes).")] = "auto",
@@ -83,7 +83,7 @@ def fit_cmd(
     """
     import warnings
 
-    from plenoptrack.calibration.fit import calibrate, read_manifest, write_report
+    from plenoptrack.calibration import calibrate, read_manifest, write_report
     from plenoptrack.io import write_table
 
     if method not in METHOD_NAMES:
@@ -156,9 +156,9 @@ def check_target(cal: CalibrationFile, image: np.ndarray, grid, cam, *, z_mm: fl
     import numpy as np
     import pandas as pd
 
-    from plenoptrack.calibration.fit import dot_table
+    from plenoptrack.calibration.measure import dot_table
+    from plenoptrack.calibration.targets import detect_target
     from plenoptrack.lightfield import decode, perspective_views
-    from plenoptrack.targets import detect_target
 
     lf = decode(image, grid, samples1d=cal.samples1d, white=white, dark=dark, camera=cam,
                 raw_path=source)

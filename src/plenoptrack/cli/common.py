@@ -11,7 +11,7 @@ from typing import TYPE_CHECKING, Any
 from plenoptrack.errors import PlenoptrackError
 
 if TYPE_CHECKING:  # the CLI imports these where they are used (start-up time)
-    from plenoptrack.calibration.fit import CalibrationFile
+    from plenoptrack.calibration.file import CalibrationFile
     from plenoptrack.camera import Camera
     from plenoptrack.mla.grid import MicrolensGrid
 
@@ -66,7 +66,7 @@ def load_inputs(mla: Path, *, camera: Path | None = None, calibration: Path | No
     grid = MicrolensGrid.load(mla)
     cal = None
     if calibration is not None:
-        from plenoptrack.calibration.fit import CalibrationFile
+        from plenoptrack.calibration.file import CalibrationFile
 
         cal = CalibrationFile.load(calibration, grid)
     explicit = load_camera(camera)

@@ -36,7 +36,7 @@ from plenoptrack.defaults import DEFAULT_SAMPLES1D
 from plenoptrack.errors import PlenoptrackError
 
 if TYPE_CHECKING:
-    from plenoptrack.calibration.fit import CalibrationFile
+    from plenoptrack.calibration.file import CalibrationFile
     from plenoptrack.lightfield import LightField, RefocusPlane
 
 

@@ -1,22 +1,55 @@
 """``plenoptrack locate``: 3D particles from one raw frame (perspective shift, Hall (2019)).
 
-Every parameter of Hall (2019) Table 10 is an option with the default of Hall (2019), except
-``--z-lim`` (default: the calibrated depth range) and the optics (main-lens focal length,
-f-number, magnification: default the camera the calibration was fitted with). Output: the
-particles table (DESIGN.md columns plus reprojection RMS and covariance sigmas),
-optionally the per-view particle images (``--images``) and plots (``--plot DIR``).
+Every option that sets a :class:`~plenoptrack.locate.params.LocateParams` field takes
+its default and its help from there (:data:`OPTION_OF` names them): the parameters of
+Hall (2019) Table 10 with its defaults, except ``--z-lim`` (default: the calibrated depth
+range) and the optics (main-lens focal length, f-number, magnification: default the
+camera the calibration was fitted with). Errors that name a parameter are printed with
+its option. Output: the particles table (the columns of ``docs/conventions.md`` plus
+reprojection RMS and covariance sigmas), optionally the per-view particle images
+(``--images``) and plots (``--plot DIR``).
 """
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
 from plenoptrack.cli.common import check_output, load_inputs
-from plenoptrack.errors import PlenoptrackError
+from plenoptrack.errors import ParameterError, PlenoptrackError
+from plenoptrack.locate.params import HELP, LocateParams
+
+#: LocateParams field -> the option that sets it (the parameter of :func:`locate_cmd`;
+#: its flag is the name with dashes). Fields not listed have no option.
+OPTION_OF = {
+    "z_lim_mm": "z_lim", "samples1d": "samples1d", "radii_mm": "radii",
+    "focal_length_mm": "focal_length_mm", "f_number": "f_number",
+    "magnification": "magnification", "eccentricity": "eccentricity",
+    "threshold_window_px": "threshold_window", "cluster_planes": "cluster_planes",
+    "min_views": "min_views", "restrict_shape": "restrict_shape", "centroid": "centroid",
+    "size_method": "size_method", "split_merged": "split_merged", "deblend": "deblend",
+    "seed": "seed",
+}
+
+_D = LocateParams()  # the defaults
+
+
+def flag_of(parameter: str) -> str:
+    """The option of a ``LocateParams`` field (``"radii_mm"`` -> ``"--radii"``), or the
+    field's name where it has none."""
+    option = OPTION_OF.get(parameter)
+    return parameter if option is None else "--" + option.replace("_", "-")
+
+
+def cli_error(exc: PlenoptrackError, path=None) -> PlenoptrackError:
+    """``exc`` as the command line says it: a parameter named by its option, and the
+    file ``path`` when ``exc`` names none."""
+    reason = exc.reason
+    if isinstance(exc, ParameterError):
+        reason = f"{flag_of(exc.parameter)} {exc.detail}"
+    return PlenoptrackError(reason, exc.path or path)
 
 
 def locate_cmd(
@@ -26,47 +59,36 @@ def locate_cmd(
                                               help="Calibration JSON.")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Particles table (.csv or "
                                       ".parquet).")],
-    method: Annotated[str, typer.Option(help="perspective (the seed's perspective-shift "
-                                        "method).")] = "perspective",
+    method: Annotated[str, typer.Option(help="perspective (the perspective-shift method "
+                                        "of Hall (2019)).")] = "perspective",
     z_lim: Annotated[tuple[float, float] | None, typer.Option(
-        "--z-lim", help="Depth bounds MIN MAX, mm (default: the calibrated range).")] = None,
-    samples1d: Annotated[int, typer.Option(help="Aperture diameter of the views used.")] = 11,
-    radii: Annotated[tuple[float, float], typer.Option(
-        help="Particle-image radius MIN MAX, object mm.")] = (0.01, 2.0),
-    focal_length_mm: Annotated[float | None, typer.Option(
-        help="Main-lens focal length for the clustering planes and size threshold, mm "
-        "(default: the camera's).")] = None,
-    f_number: Annotated[float | None, typer.Option(
-        help="Main-lens f-number for the cluster size threshold (default: the camera's).")]
-    = None,
-    magnification: Annotated[float | None, typer.Option(
-        help="Nominal magnification, negative (default: the camera's).")] = None,
-    eccentricity: Annotated[tuple[float, float], typer.Option(
-        help="Particle-image eccentricity MIN MAX.")] = (0.0, 0.8),
-    threshold_window: Annotated[int, typer.Option(
-        help="Averaging window subtracted before thresholding, view px.")] = 100,
-    cluster_planes: Annotated[int, typer.Option(help="Number of clustering planes.")] = 10,
-    min_views: Annotated[int, typer.Option(help="Least views a particle is found in.")] = 10,
-    restrict_shape: Annotated[tuple[float, float], typer.Option(
-        help="Allowed relative deviation of image area and eccentricity (inf = none).")]
-    = (math.inf, math.inf),
+        "--z-lim", help=HELP["z_lim_mm"])] = _D.z_lim_mm,
+    samples1d: Annotated[int, typer.Option(help=HELP["samples1d"])] = _D.samples1d,
+    radii: Annotated[tuple[float, float], typer.Option(help=HELP["radii_mm"])] = _D.radii_mm,
+    focal_length_mm: Annotated[float | None, typer.Option(help=HELP["focal_length_mm"])
+                               ] = _D.focal_length_mm,
+    f_number: Annotated[float | None, typer.Option(help=HELP["f_number"])] = _D.f_number,
+    magnification: Annotated[float | None, typer.Option(help=HELP["magnification"])
+                             ] = _D.magnification,
+    eccentricity: Annotated[tuple[float, float], typer.Option(help=HELP["eccentricity"])
+                            ] = _D.eccentricity,
+    threshold_window: Annotated[int, typer.Option(help=HELP["threshold_window_px"])
+                                ] = _D.threshold_window_px,
+    cluster_planes: Annotated[int, typer.Option(help=HELP["cluster_planes"])
+                              ] = _D.cluster_planes,
+    min_views: Annotated[int, typer.Option(help=HELP["min_views"])] = _D.min_views,
+    restrict_shape: Annotated[tuple[float, float], typer.Option(help=HELP["restrict_shape"])
+                              ] = _D.restrict_shape,
     background: Annotated[Path | None, typer.Option(
         help="Background image: views are divided by its views.")] = None,
     dark: Annotated[Path | None, typer.Option(
         "--dark", help="Dark frame subtracted from RAW and from the background.")] = None,
-    centroid: Annotated[str, typer.Option(
-        help="Particle-image centroid: weighted (default) or binary (the seed's).")]
-    = "weighted",
-    size_method: Annotated[str, typer.Option(
-        help="In-plane area: contrast (default) or otsu (the seed's).")] = "contrast",
+    centroid: Annotated[str, typer.Option(help=HELP["centroid"])] = _D.centroid,
+    size_method: Annotated[str, typer.Option(help=HELP["size_method"])] = _D.size_method,
     split_merged: Annotated[bool, typer.Option(
-        "--split-merged/--no-split-merged",
-        help="Split touching particle images along their necks (off: the seed's "
-        "segmentation).")] = True,
+        "--split-merged/--no-split-merged", help=HELP["split_merged"])] = _D.split_merged,
     deblend: Annotated[bool, typer.Option(
-        "--deblend/--no-deblend",
-        help="Re-measure merged particle images as unions of discs and locate the "
-        "particles hidden in them (off: the seed's method).")] = True,
+        "--deblend/--no-deblend", help=HELP["deblend"])] = _D.deblend,
     camera: Annotated[Path | None, typer.Option(
         "--camera", help="Camera TOML (default: the calibration's or the MLA file's).")]
     = None,
@@ -75,12 +97,10 @@ def locate_cmd(
     = None,
     plot: Annotated[Path | None, typer.Option(
         "--plot", help="Folder for centre_view.png and particles_3d.png.")] = None,
-    seed: Annotated[int, typer.Option(help="Random state of k-means.")] = 0,
+    seed: Annotated[int, typer.Option(help=HELP["seed"])] = _D.seed,
 ) -> None:
-    """Locate particles in 3D: position, in-plane size and shape, confidence (seed Ch. V)."""
-    from plenoptrack.io import read_image, write_table
-    from plenoptrack.locate.perspective import LocateParams, frame_views, locate_views
-
+    """Locate particles in 3D: position, in-plane size and shape, confidence (Hall (2019)
+    Ch. V)."""
     if method != "perspective":
         raise PlenoptrackError(f"--method {method!r} is not available (perspective)")
     check_output(out)
@@ -88,8 +108,6 @@ def locate_cmd(
         check_output(images_out)
     if plot is not None and plot.exists() and not plot.is_dir():
         raise PlenoptrackError("plot path exists and is not a folder", plot)
-    if size_method not in ("contrast", "otsu"):
-        raise PlenoptrackError(f"--size-method must be contrast or otsu, got {size_method!r}")
     params = LocateParams(
         z_lim_mm=z_lim, samples1d=samples1d, radii_mm=radii, focal_length_mm=focal_length_mm,
         f_number=f_number, magnification=magnification, eccentricity=eccentricity,
@@ -97,13 +115,27 @@ def locate_cmd(
         cluster_planes=cluster_planes, min_views=min_views, restrict_shape=restrict_shape,
         centroid=centroid, size_method=size_method, split_merged=split_merged,
         deblend=deblend, seed=seed)
-    params.validate()
+    try:
+        params.validate()
+    except PlenoptrackError as exc:
+        raise cli_error(exc) from None
+    _run(raw, mla, calibration, out, params, background=background, dark=dark,
+         camera=camera, images_out=images_out, plot=plot)
+
+
+def _run(raw: Path, mla: Path, calibration: Path, out: Path, params: LocateParams, *,
+         background: Path | None, dark: Path | None, camera: Path | None,
+         images_out: Path | None, plot: Path | None) -> None:
+    """Load the inputs, locate, write the outputs and print the summary line."""
+    from plenoptrack.io import read_image, write_table
+    from plenoptrack.locate.pipeline import frame_views, locate_views
+
     inp = load_inputs(mla, camera=camera, calibration=calibration)
     grid, cam, cal = inp.grid, inp.camera, inp.calibration
     try:
         params = params.with_optics(cam)
     except PlenoptrackError as exc:
-        raise PlenoptrackError(exc.reason, inp.camera_source) from None
+        raise cli_error(exc, inp.camera_source) from None
     img = read_image(raw)
     grid.check_image(img, raw)
     bg = dk = None
@@ -114,11 +146,11 @@ def locate_cmd(
         dk = read_image(dark)
         grid.check_image(dk, dark)
     try:
-        views = frame_views(img, grid, samples1d=samples1d, camera=cam, background=bg,
-                            dark=dk, raw_path=raw)
+        views = frame_views(img, grid, samples1d=params.samples1d, camera=cam,
+                            background=bg, dark=dk, raw_path=raw)
         res = locate_views(views, cal.model, params=params)
     except PlenoptrackError as exc:
-        raise PlenoptrackError(exc.reason, exc.path or raw) from None
+        raise cli_error(exc, raw) from None
     write_table(out, res.particles)
     if images_out is not None:
         write_table(images_out, res.images)
@@ -127,11 +159,10 @@ def locate_cmd(
 
         plot_particles(plot, views, res.particles, model=cal.model)
     i = res.info
-    o = i["optics"]
-    typer.echo(f"{i['n_particles']} particles from {i['n_images']} particle images "
-               f"({i['n_unassigned']} unassigned) in {i['t_total_s']:.2f} s -> {out} "
-               f"(optics: F {o['focal_length_mm']:g} mm f/{o['f_number']:g}, "
-               f"M {o['magnification']:g})")
+    typer.echo(f"{i.n_particles} particles from {i.n_images} particle images "
+               f"({i.n_unassigned} unassigned) in {i.t_total_s:.2f} s -> {out} "
+               f"(optics: F {i.focal_length_mm:g} mm f/{i.f_number:g}, "
+               f"M {i.magnification:g})")
 
 
 def register(app: typer.Typer) -> None:

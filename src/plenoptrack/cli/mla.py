@@ -51,7 +51,7 @@ def calibrate(
     """
     from plenoptrack.errors import PlenoptrackError
     from plenoptrack.io import read_image, read_mean_image
-    from plenoptrack.mla.calibrate import calibrate_white
+    from plenoptrack.mla import calibrate_white
 
     check_output(output)
     cam = load_camera(camera)

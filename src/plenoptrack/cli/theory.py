@@ -42,7 +42,7 @@ def theory(
 
     stored = []
     if calibration is not None:
-        from plenoptrack.calibration.fit import CalibrationFile
+        from plenoptrack.calibration.file import CalibrationFile
 
         stored.append((CalibrationFile.load(calibration).camera, calibration))
     if mla is not None:

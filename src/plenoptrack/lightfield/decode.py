@@ -271,7 +271,7 @@ class LightField(ViewGeometry):
     @property
     def st_mm(self) -> np.ndarray:
         """``(s, t)`` of each lens on the microlens plane, mm, shape (n_lenses, 2)."""
-        return _grid_with_camera(self.grid, self.camera).lens_positions_mm()
+        return grid_with_camera(self.grid, self.camera).lens_positions_mm()
 
     def lattice_images(self) -> tuple[np.ndarray, np.ndarray]:
         """Native samples arranged by lattice index, no interpolation.
@@ -293,7 +293,7 @@ class LightField(ViewGeometry):
         return out, lo
 
 
-def _grid_with_camera(grid: MicrolensGrid, camera: Camera | None) -> MicrolensGrid:
+def grid_with_camera(grid: MicrolensGrid, camera: Camera | None) -> MicrolensGrid:
     """The grid, carrying ``camera`` when one is given (a shallow copy)."""
     if camera is None or camera is grid.camera:
         return grid

@@ -21,6 +21,7 @@ rectangular arrays (the native sampling).
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 from typing import Any
 
@@ -29,7 +30,7 @@ from numba import njit, prange
 
 from plenoptrack.camera import Camera
 from plenoptrack.errors import PlenoptrackError
-from plenoptrack.lightfield.decode import LightField, ViewGeometry, _grid_with_camera
+from plenoptrack.lightfield.decode import LightField, ViewGeometry, grid_with_camera
 from plenoptrack.mla.grid import MicrolensGrid
 
 
@@ -274,7 +275,7 @@ class Views(ViewGeometry):
     @property
     def st0_mm(self) -> np.ndarray:
         """``(s0, t0)``: microlens-plane position of view pixel (0, 0), mm."""
-        g = _grid_with_camera(self.grid, self.camera)
+        g = grid_with_camera(self.grid, self.camera)
         return g.sensor_px_to_mm(np.array([self.x0_px, self.y0_px])) / \
             self.require_camera().micro_image_scale
 
@@ -311,17 +312,34 @@ def supersampled_shape(shape: tuple[int, int], supersample: int) -> tuple[int, i
     return (shape[0] - 1) * k + 1, (shape[1] - 1) * k + 1
 
 
-def _cached_resampler(grid: MicrolensGrid, step_px: float | None) -> Resampler:
-    """:meth:`Resampler.for_grid`, kept on the grid object (per step and lattice
-    fingerprint), so that a sequence of frames decoded with one grid builds the weights
-    once (0.5 s for a 6600 x 4400 hexagonal grid)."""
+#: Resampling weights of the grids used last, by (exact lattice model, step): a sequence
+#: of frames decoded with one grid builds them once (0.5 s for a 6600 x 4400 hexagonal
+#: grid). Held here, by the module that builds them; at most ``_RESAMPLERS_KEPT``.
+_RESAMPLERS: dict[tuple[str, float], Resampler] = {}
+_RESAMPLERS_KEPT = 2
+
+
+def _lattice_key(grid: MicrolensGrid) -> str:
+    """Hash of everything :meth:`Resampler.for_grid` reads from the grid (exact values,
+    unlike the rounded :meth:`MicrolensGrid.fingerprint`)."""
+    h = hashlib.sha256(grid.layout.encode())
+    for a in (np.asarray(grid.image_shape, dtype=np.int64), grid.origin_px, grid.basis_px,
+              grid.distortion_px, grid.indices):
+        h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+def cached_resampler(grid: MicrolensGrid, step_px: float | None = None) -> Resampler:
+    """:meth:`Resampler.for_grid` of ``grid`` at ``step_px`` (default
+    :func:`default_step_px`), built once per lattice model and step and reused by later
+    calls (the last :data:`_RESAMPLERS_KEPT` are kept)."""
     step = default_step_px(grid) if step_px is None else float(step_px)
-    key = (grid.fingerprint(), round(step, 9))
-    cache = grid.__dict__.setdefault("_resampler_cache", {})
-    if key not in cache:
-        cache.clear()
-        cache[key] = Resampler.for_grid(grid, step)
-    return cache[key]
+    key = (_lattice_key(grid), round(step, 9))
+    if key not in _RESAMPLERS:
+        while len(_RESAMPLERS) >= _RESAMPLERS_KEPT:
+            del _RESAMPLERS[next(iter(_RESAMPLERS))]
+        _RESAMPLERS[key] = Resampler.for_grid(grid, step)
+    return _RESAMPLERS[key]
 
 
 def perspective_views(lf: LightField, *, step_px: float | None = None,
@@ -345,7 +363,7 @@ def perspective_views(lf: LightField, *, step_px: float | None = None,
         ``images`` of shape ``(n_views, n_rows, n_cols)`` float32, indexed
         ``[view, row (t), col (s)]``.
     """
-    rs = resampler if resampler is not None else _cached_resampler(lf.grid, step_px)
+    rs = resampler if resampler is not None else cached_resampler(lf.grid, step_px)
     imgs = rs.apply(lf.samples)
     return Views(images=imgs, offsets_px=lf.offsets_px.copy(), x0_px=rs.x0_px, y0_px=rs.y0_px,
                  step_px=rs.step_px, grid=lf.grid, camera=lf.camera, native=lf)

@@ -1,7 +1,7 @@
 """Clustering of particle images into particles (Hall (2019) Chapter V.B.ii, Table 13).
 
 Every particle image ``(u, v, s_m, t_m)`` (one row of
-:func:`plenoptrack.segment.find_particle_images`) is refocused to a set of planes
+:func:`plenoptrack.locate.segment.find_particle_images`) is refocused to a set of planes
 ``alpha`` with Hall (2019) Eq. 14, ``s' = u + (s_m - u) alpha``, ``t' = v + (t_m - v)
 alpha``. At the plane nearest a particle's depth its images form a tight cluster; k-means
 (scikit-learn's ``KMeans`` computation, k-means++ initialisation, fixed seed, compiled here:
@@ -61,9 +61,8 @@ Departures from Hall (2019), to make the result robust and the work bounded
   centre lies in the tile's core are judged. A tight cluster lies entirely in the tile
   holding its centre, so the accepted clusters are those of a global k-means (checked in
   ``benchmarks/bench_segment_cluster.py``) at a fraction of the cost (k-means is
-  O(n k) per iteration: 48,000 images with k = 500 took ~1-3 s per plane with
-  scikit-learn on two cores). Fields with ``k <= 1.5 tile_particles`` use one tile, i.e.
-  the global k-means of Hall (2019).
+  O(n k) per iteration, and ``k`` grows with the field). Fields with
+  ``k <= 1.5 tile_particles`` use one tile, i.e. the global k-means of Hall (2019).
 * The second loop stops after ``patience`` increments of ``k`` that accepted nothing, when
   fewer than ``min_views`` views hold unassigned images, or after ``max_extra_k``
   increments (default: the initial ``k``, the bound of Hall (2019), but at most 10). If more than
@@ -79,10 +78,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 import pandas as pd
-from numba import njit
 
+from plenoptrack._shared import regions
 from plenoptrack.errors import PlenoptrackError
-from plenoptrack.locate._cluster_kernels import lloyd
+from plenoptrack.locate import _cluster_kernels as kernels
 
 __all__ = ["ClusterResult", "cluster_particle_images", "project_to_plane", "size_thresholds"]
 
@@ -139,251 +138,6 @@ class ClusterResult:
     n_dropped_particles: int = 0
     n_merged_fragments: int = 0
     warnings: list[str] = field(default_factory=list)
-
-
-def project_to_plane(u, v, s, t, alpha):
-    """Hall (2019) Eq. 14: ``(s', t') = (u + (s - u) alpha, v + (t - v) alpha)``, mm.
-
-    References
-    ----------
-    .. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
-       from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
-       University, 2019.
-    """
-    return u + (s - u) * alpha, v + (t - v) * alpha
-
-
-def size_thresholds(alphas: np.ndarray, aperture_mm: float, factor: float = 1.2) -> np.ndarray:
-    """Cluster size threshold ``T`` of each plane (Hall (2019) Eq. 15, corrected), mm.
-
-    Parameters
-    ----------
-    alphas : array_like, shape (n_planes,)
-        Refocus parameters of the planes (any order, distinct).
-    aperture_mm : float
-        Main-lens aperture diameter ``D = F / f_n``, mm.
-    factor : float
-        Allowance for experimental error (1.2 in Hall (2019)).
-
-    Returns
-    -------
-    ndarray, shape (n_planes,)
-        ``factor * D * |alpha_s - alpha_half| / alpha_half``, the larger of the two
-        half-way points to the neighbouring planes (an end plane mirrors its one
-        neighbour). A single plane gets ``inf`` (every cluster is accepted).
-
-    References
-    ----------
-    .. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
-       from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
-       University, 2019.
-    """
-    a = np.asarray(alphas, dtype=float)
-    n = len(a)
-    if n == 1:
-        return np.array([np.inf])
-    order = np.argsort(a)
-    srt = a[order]
-    t = np.empty(n)
-    for i in range(n):
-        halves = []
-        if i > 0:
-            halves.append(0.5 * (srt[i] + srt[i - 1]))
-        if i < n - 1:
-            halves.append(0.5 * (srt[i] + srt[i + 1]))
-        if len(halves) == 1:  # end plane: mirror the one neighbour
-            halves.append(2.0 * srt[i] - halves[0])
-        t[i] = max(abs(srt[i] - h) / h for h in halves)
-    out = np.empty(n)
-    out[order] = factor * float(aperture_mm) * t
-    return out
-
-
-@njit(cache=True)
-def _trim_clusters(x, y, order, starts, limit, max_trim):  # pragma: no cover - numba
-    """Largest core of each cluster smaller than ``limit``, trimming at most ``max_trim``
-    (a fraction) of its members, farthest from the cluster median first.
-
-    Reorders ``order[starts[j]:starts[j + 1]]`` by distance from the median and returns
-    the core size ``n_keep[j]`` (0 when no admissible core exists) and the full size
-    (largest pairwise distance) of each cluster."""
-    nk = len(starts) - 1
-    keep = np.zeros(nk, dtype=np.int64)
-    full = np.zeros(nk)
-    lim2 = limit * limit
-    for j in range(nk):
-        a, b = starts[j], starts[j + 1]
-        m = b - a
-        if m == 0:
-            continue
-        idx = order[a:b].copy()
-        mx = np.median(x[idx])
-        my = np.median(y[idx])
-        d = (x[idx] - mx) ** 2 + (y[idx] - my) ** 2
-        srt = np.argsort(d, kind="mergesort")
-        idx = idx[srt]
-        order[a:b] = idx
-        best = 0.0
-        n_ok = 0
-        for p in range(m):
-            ip = idx[p]
-            for q in range(p):
-                iq = idx[q]
-                dd = (x[ip] - x[iq]) ** 2 + (y[ip] - y[iq]) ** 2
-                if dd > best:
-                    best = dd
-            if best < lim2:
-                n_ok = p + 1
-        full[j] = math.sqrt(best)
-        keep[j] = n_ok if n_ok >= m - int(max_trim * m) else 0
-    return keep, full
-
-
-def _group(labels: np.ndarray, k: int):
-    order = np.argsort(labels, kind="stable")
-    counts = np.bincount(labels, minlength=k)
-    starts = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-    return order.astype(np.int64), starts
-
-
-def _kmeanspp_seeds(X: np.ndarray, k: int, seed: int | np.random.RandomState) -> np.ndarray:
-    """Indices into ``X`` of scikit-learn's k-means++ seeds for ``KMeans(n_clusters=k,
-    random_state=seed)`` (unit weights), ``X`` (n, d) centred as its ``fit`` centres
-    the data.
-
-    The steps of its ``_kmeans_plusplus`` (greedy, ``2 + log k`` candidates per centre)
-    with the same draws from ``RandomState(seed)`` (or from the given ``RandomState``,
-    which is advanced as scikit-learn advances its own between the ``n_init`` runs),
-    compiled (:func:`_kmeanspp_kernel`): the per-centre NumPy calls cost more than the
-    arithmetic for the small tiles here. The distances are summed in another order than
-    its BLAS products, so a choice between candidates of equal potential up to rounding
-    may differ; candidates at the same coordinates (duplicated points) are told apart as
-    it does, by their order."""
-    n = len(X)
-    trials = 2 + int(np.log(k))
-    rs = seed if isinstance(seed, np.random.RandomState) else np.random.RandomState(seed)
-    first = rs.choice(n, p=np.full(n, 1.0 / n))
-    u = rs.uniform(size=(max(k - 1, 0), trials))
-    xx = np.einsum("ij,ij->i", X, X)  # sklearn row_norms(X, squared=True)
-    return _kmeanspp_kernel(np.ascontiguousarray(X, dtype=np.float64), xx, int(first), u,
-                            int(k))
-
-
-@njit(cache=True)
-def _sq_dist(X, xx, q, cap, out):  # pragma: no cover - numba
-    """``out[i] = min(max(|X_i - X_q|^2, 0), cap[i])`` as scikit-learn's
-    ``euclidean_distances`` forms it (``-2 x.y + |y|^2 + |x|^2``); returns its sum."""
-    n, dim = X.shape
-    cq = 0.0
-    for j in range(dim):
-        cq += X[q, j] * X[q, j]
-    tot = 0.0
-    for i in range(n):
-        dot = 0.0
-        for j in range(dim):
-            dot += X[q, j] * X[i, j]
-        v = max(-2.0 * dot + cq + xx[i], 0.0)
-        v = min(v, cap[i])
-        out[i] = v
-        tot += v
-    return tot
-
-
-@njit(cache=True)
-def _kmeanspp_kernel(X, xx, first, u, k):  # pragma: no cover - numba
-    """Greedy k-means++ seeding (see :func:`_kmeanspp_seeds`); ``u[c - 1]``: the uniform
-    draws for centre ``c``."""
-    n = X.shape[0]
-    trials = u.shape[1]
-    idx = np.empty(k, dtype=np.int64)
-    idx[0] = first
-    closest = np.empty(n)
-    cap = np.empty(n)
-    for i in range(n):
-        cap[i] = np.inf
-    pot = _sq_dist(X, xx, first, cap, closest)
-    cum = np.empty(n)
-    dist = np.empty((trials, n))
-    cand = np.empty(trials, dtype=np.int64)
-    for c in range(1, k):
-        s = 0.0
-        for i in range(n):
-            s += closest[i]
-            cum[i] = s
-        for t in range(trials):
-            # np.searchsorted(cum, v) (side "left"): the first i with cum[i] >= v
-            v = u[c - 1, t] * pot
-            lo, hi = 0, n
-            while lo < hi:
-                mid = (lo + hi) // 2
-                if cum[mid] < v:
-                    lo = mid + 1
-                else:
-                    hi = mid
-            cand[t] = min(lo, n - 1)
-        best = 0
-        best_pot = np.inf
-        for t in range(trials):
-            cp = _sq_dist(X, xx, cand[t], closest, dist[t])
-            if cp < best_pot:
-                best_pot = cp
-                best = t
-        pot = best_pot
-        for i in range(n):
-            closest[i] = dist[best, i]
-        idx[c] = cand[best]
-    return idx
-
-
-def _same_clustering(a: np.ndarray, b: np.ndarray, k: int) -> bool:
-    """scikit-learn's ``_is_same_clustering``: every label of ``a`` maps to one label of
-    ``b``."""
-    return len(np.unique(a * k + b)) == len(np.unique(a))
-
-
-def _kmeans(P: np.ndarray, k: int, seed: int, n_init: int, max_iter: int) -> np.ndarray:
-    """Labels of ``KMeans(n_clusters=k, init="k-means++", n_init=n_init,
-    random_state=seed, max_iter=max_iter, algorithm="lloyd").fit_predict(P)``.
-
-    The same computation done here step by step as its ``fit`` does it (centring,
-    tolerance, the k-means++ seeding of :func:`_kmeanspp_seeds`, single-threaded Lloyd
-    runs of :func:`plenoptrack.locate._cluster_kernels.lloyd`, the best of ``n_init``
-    runs by inertia as it picks it), without the per-call validation, which for the
-    hundreds of small runs of a frame cost more than the clustering, and without
-    importing scikit-learn. The labels are scikit-learn's but where rounding decides
-    between candidate seeds (:func:`_kmeanspp_seeds`) or between equidistant centres
-    (:mod:`plenoptrack.locate._cluster_kernels`)."""
-    if k >= len(P):
-        return np.arange(len(P), dtype=np.int64)
-    if k <= 1:
-        return np.zeros(len(P), dtype=np.int64)
-    X = np.array(P, dtype=np.float64, order="C")
-    tol = float(np.mean(np.var(X, axis=0)) * 1e-4)  # sklearn _tolerance(X, 1e-4)
-    X -= X.mean(axis=0)
-    rs = np.random.RandomState(seed)
-    best, best_inertia = None, math.inf
-    for _ in range(n_init):
-        centres = X[_kmeanspp_seeds(X, k, rs)]
-        labels, inertia, _, _ = lloyd(X, centres, max_iter, tol)
-        if best is None or (inertia < best_inertia and not _same_clustering(labels, best, k)):
-            best, best_inertia = labels, inertia
-    return best
-
-
-def _tiles(P: np.ndarray, k: int, tile_particles: int, margin: float):
-    """Core boxes (x0, x1, y0, y1) tiling the bounding box of ``P`` into about
-    ``k / tile_particles`` tiles; a single tile (everything) for small ``k``."""
-    lo, hi = P.min(axis=0), P.max(axis=0)
-    n_t = k / float(tile_particles)
-    if n_t <= 1.5:
-        return [(-np.inf, np.inf, -np.inf, np.inf)]
-    w, h = max(hi[0] - lo[0], 1e-9), max(hi[1] - lo[1], 1e-9)
-    nx = max(1, int(round(math.sqrt(n_t * w / h))))
-    ny = max(1, int(round(n_t / nx)))
-    xs = np.linspace(lo[0], hi[0], nx + 1)
-    ys = np.linspace(lo[1], hi[1], ny + 1)
-    xs[0], xs[-1], ys[0], ys[-1] = -np.inf, np.inf, -np.inf, np.inf
-    return [(xs[i], xs[i + 1], ys[j], ys[j + 1]) for j in range(ny) for i in range(nx)]
 
 
 def cluster_particle_images(
@@ -443,11 +197,10 @@ def cluster_particle_images(
         (0: the rule of Hall (2019)).
     k_factor : float
         ``k`` is ``ceil(k_factor * max images in one view)`` (+ the increment of the second
-        loop). 1 is the rule of Hall (2019); the default 2 over-segments, and the split clusters
-        of one particle are merged again (same-plane merge and fragment merge): with
-        exactly ``k`` centres k-means often puts one centre on two particles and two on
-        one, which left 17 % of 500 synthetic particles unfound (83 % found once, 5.5 s;
-        k_factor 2: 100 %, 1.9 s, ``benchmarks/bench_segment_cluster.py``).
+        loop). 1 is the rule of Hall (2019); the default 2 over-segments, and the split
+        clusters of one particle are merged again (same-plane merge and fragment merge):
+        with exactly ``k`` centres k-means often puts one centre on two particles and two
+        on one, which leaves particles unfound (``benchmarks/bench_segment_cluster.py``).
     fit_tol : float or None
         Consistency test of a cluster as the images of *one* point: ``s = k u + s0``,
         ``t = k v + t0`` (a common slope ``k = 1 - 1 / alpha_p``) is fitted; the cluster is
@@ -548,7 +301,8 @@ def cluster_particle_images(
                 kk = int(lab.max()) + 1
                 order, starts = _group(lab, kk)
                 xs, ys = P[loc, 0], P[loc, 1]
-                n_keep, _ = _trim_clusters(xs, ys, order, starts, thr[p], trim_fraction)
+                n_keep, _ = kernels.trim_clusters(xs, ys, order, starts, thr[p],
+                                                  trim_fraction)
                 rank = np.empty(len(loc), dtype=np.int64)
                 rank[order] = np.arange(len(loc)) - np.repeat(starts[:-1], np.diff(starts))
                 core = rank < n_keep[lab]
@@ -638,6 +392,145 @@ def cluster_particle_images(
     return res
 
 
+def project_to_plane(u, v, s, t, alpha):
+    """Hall (2019) Eq. 14: ``(s', t') = (u + (s - u) alpha, v + (t - v) alpha)``, mm.
+
+    References
+    ----------
+    .. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
+       from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
+       University, 2019.
+    """
+    return u + (s - u) * alpha, v + (t - v) * alpha
+
+
+def size_thresholds(alphas: np.ndarray, aperture_mm: float, factor: float = 1.2) -> np.ndarray:
+    """Cluster size threshold ``T`` of each plane (Hall (2019) Eq. 15, corrected), mm.
+
+    Parameters
+    ----------
+    alphas : array_like, shape (n_planes,)
+        Refocus parameters of the planes (any order, distinct).
+    aperture_mm : float
+        Main-lens aperture diameter ``D = F / f_n``, mm.
+    factor : float
+        Allowance for experimental error (1.2 in Hall (2019)).
+
+    Returns
+    -------
+    ndarray, shape (n_planes,)
+        ``factor * D * |alpha_s - alpha_half| / alpha_half``, the larger of the two
+        half-way points to the neighbouring planes (an end plane mirrors its one
+        neighbour). A single plane gets ``inf`` (every cluster is accepted).
+
+    References
+    ----------
+    .. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
+       from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
+       University, 2019.
+    """
+    a = np.asarray(alphas, dtype=float)
+    n = len(a)
+    if n == 1:
+        return np.array([np.inf])
+    order = np.argsort(a)
+    srt = a[order]
+    t = np.empty(n)
+    for i in range(n):
+        halves = []
+        if i > 0:
+            halves.append(0.5 * (srt[i] + srt[i - 1]))
+        if i < n - 1:
+            halves.append(0.5 * (srt[i] + srt[i + 1]))
+        if len(halves) == 1:  # end plane: mirror the one neighbour
+            halves.append(2.0 * srt[i] - halves[0])
+        t[i] = max(abs(srt[i] - h) / h for h in halves)
+    out = np.empty(n)
+    out[order] = factor * float(aperture_mm) * t
+    return out
+
+
+def _kmeans(P: np.ndarray, k: int, seed: int, n_init: int, max_iter: int) -> np.ndarray:
+    """Labels of ``KMeans(n_clusters=k, init="k-means++", n_init=n_init,
+    random_state=seed, max_iter=max_iter, algorithm="lloyd").fit_predict(P)``.
+
+    The same computation done here step by step as its ``fit`` does it (centring,
+    tolerance, the k-means++ seeding of :func:`_kmeanspp_seeds`, single-threaded Lloyd
+    runs of :func:`plenoptrack.locate._cluster_kernels.lloyd`, the best of ``n_init``
+    runs by inertia as it picks it), without the per-call validation, which for the
+    hundreds of small runs of a frame cost more than the clustering, and without
+    importing scikit-learn. The labels are scikit-learn's but where rounding decides
+    between candidate seeds (:func:`_kmeanspp_seeds`) or between equidistant centres
+    (:mod:`plenoptrack.locate._cluster_kernels`)."""
+    if k >= len(P):
+        return np.arange(len(P), dtype=np.int64)
+    if k <= 1:
+        return np.zeros(len(P), dtype=np.int64)
+    X = np.array(P, dtype=np.float64, order="C")
+    tol = float(np.mean(np.var(X, axis=0)) * 1e-4)  # sklearn _tolerance(X, 1e-4)
+    X -= X.mean(axis=0)
+    rs = np.random.RandomState(seed)
+    best, best_inertia = None, math.inf
+    for _ in range(n_init):
+        centres = X[_kmeanspp_seeds(X, k, rs)]
+        labels, inertia, _, _ = kernels.lloyd(X, centres, max_iter, tol)
+        if best is None or (inertia < best_inertia and not _same_clustering(labels, best, k)):
+            best, best_inertia = labels, inertia
+    return best
+
+
+def _kmeanspp_seeds(X: np.ndarray, k: int, seed: int | np.random.RandomState) -> np.ndarray:
+    """Indices into ``X`` of scikit-learn's k-means++ seeds for ``KMeans(n_clusters=k,
+    random_state=seed)`` (unit weights), ``X`` (n, d) centred as its ``fit`` centres
+    the data.
+
+    The steps of its ``_kmeans_plusplus`` (greedy, ``2 + log k`` candidates per centre)
+    with the same draws from ``RandomState(seed)`` (or from the given ``RandomState``,
+    which is advanced as scikit-learn advances its own between the ``n_init`` runs),
+    compiled (:func:`plenoptrack.locate._cluster_kernels.kmeanspp_kernel`): the
+    per-centre NumPy calls cost more than the arithmetic for the small tiles here. The
+    distances are summed in another order than its BLAS products, so a choice between
+    candidates of equal potential up to rounding may differ; candidates at the same
+    coordinates (duplicated points) are told apart as it does, by their order."""
+    n = len(X)
+    trials = 2 + int(np.log(k))
+    rs = seed if isinstance(seed, np.random.RandomState) else np.random.RandomState(seed)
+    first = rs.choice(n, p=np.full(n, 1.0 / n))
+    u = rs.uniform(size=(max(k - 1, 0), trials))
+    xx = np.einsum("ij,ij->i", X, X)  # sklearn row_norms(X, squared=True)
+    return kernels.kmeanspp_kernel(np.ascontiguousarray(X, dtype=np.float64), xx, int(first),
+                                   u, int(k))
+
+
+def _same_clustering(a: np.ndarray, b: np.ndarray, k: int) -> bool:
+    """scikit-learn's ``_is_same_clustering``: every label of ``a`` maps to one label of
+    ``b``."""
+    return len(np.unique(a * k + b)) == len(np.unique(a))
+
+
+def _tiles(P: np.ndarray, k: int, tile_particles: int, margin: float):
+    """Core boxes (x0, x1, y0, y1) tiling the bounding box of ``P`` into about
+    ``k / tile_particles`` tiles; a single tile (everything) for small ``k``."""
+    lo, hi = P.min(axis=0), P.max(axis=0)
+    n_t = k / float(tile_particles)
+    if n_t <= 1.5:
+        return [(-np.inf, np.inf, -np.inf, np.inf)]
+    w, h = max(hi[0] - lo[0], 1e-9), max(hi[1] - lo[1], 1e-9)
+    nx = max(1, int(round(math.sqrt(n_t * w / h))))
+    ny = max(1, int(round(n_t / nx)))
+    xs = np.linspace(lo[0], hi[0], nx + 1)
+    ys = np.linspace(lo[1], hi[1], ny + 1)
+    xs[0], xs[-1], ys[0], ys[-1] = -np.inf, np.inf, -np.inf, np.inf
+    return [(xs[i], xs[i + 1], ys[j], ys[j + 1]) for j in range(ny) for i in range(nx)]
+
+
+def _group(labels: np.ndarray, k: int):
+    order = np.argsort(labels, kind="stable")
+    counts = np.bincount(labels, minlength=k)
+    starts = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+    return order.astype(np.int64), starts
+
+
 def _consistent_core(mem, full, u, v, s, t, view, tol, min_views):
     """Members of a cluster consistent with one point (see ``fit_tol``); empty if the
     cluster is not one particle or too few views remain. The line is fitted to the core
@@ -658,14 +551,6 @@ def _consistent_core(mem, full, u, v, s, t, view, tol, min_views):
     return core
 
 
-def _find_root(parent: list[int], i: int) -> int:
-    """Root of ``i`` in a union-find forest ``parent`` (with path halving)."""
-    while parent[i] != i:
-        parent[i] = parent[parent[i]]
-        i = parent[i]
-    return i
-
-
 def _merge_split(members, cx, cy, xs, ys, T):
     """Group accepted clusters of one k-means run whose centres are within ``T`` and whose
     union is still smaller than ``T`` (one particle split in two by k-means). Returns
@@ -676,20 +561,21 @@ def _merge_split(members, cx, cy, xs, ys, T):
     from scipy.spatial import cKDTree
 
     pairs = cKDTree(np.column_stack([cx, cy])).query_pairs(T, output_type="ndarray")
-    parent = list(range(n))
+    parent = np.arange(n, dtype=np.int64)  # union-find forest of the clusters
 
     for i, j in pairs:
-        ri, rj = _find_root(parent, int(i)), _find_root(parent, int(j))
+        ri, rj = regions.find_root(parent, int(i)), regions.find_root(parent, int(j))
         if ri == rj:
             continue
-        mem = np.concatenate([members[q] for q in range(n) if _find_root(parent, q) in (ri, rj)])
+        mem = np.concatenate([members[q] for q in range(n)
+                              if regions.find_root(parent, q) in (ri, rj)])
         px, py = xs[mem], ys[mem]
         d2 = (px[:, None] - px[None]) ** 2 + (py[:, None] - py[None]) ** 2
         if math.sqrt(float(d2.max())) < T:
             parent[max(ri, rj)] = min(ri, rj)
     groups: dict[int, list[int]] = {}
     for q in range(n):
-        groups.setdefault(_find_root(parent, q), []).append(q)
+        groups.setdefault(regions.find_root(parent, q), []).append(q)
     return list(groups.values())
 
 
@@ -718,11 +604,11 @@ def _merge_fragments(lab, plane_arr, view, n_views, u, v, s, t, alphas, thr, ape
     if not len(pairs):
         return 0
     vsets = [set(view[m].tolist()) for m in members]
-    parent = list(range(n_cl))
+    parent = np.arange(n_cl, dtype=np.int64)  # union-find forest of the clusters
 
     merged = 0
     for i, j in pairs:
-        ri, rj = _find_root(parent, int(i)), _find_root(parent, int(j))
+        ri, rj = regions.find_root(parent, int(i)), regions.find_root(parent, int(j))
         if ri == rj:
             continue
         a_set, b_set = vsets[ri], vsets[rj]
@@ -743,7 +629,7 @@ def _merge_fragments(lab, plane_arr, view, n_views, u, v, s, t, alphas, thr, ape
         members[keep] = mem
         vsets[keep] = a_set | b_set
         merged += 1
-    root = np.array([_find_root(parent, c) for c in range(n_cl)])
+    root = np.array([regions.find_root(parent, c) for c in range(n_cl)])
     lab[sel] = root[lab[sel]]
     return merged
 

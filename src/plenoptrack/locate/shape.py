@@ -18,7 +18,8 @@ cost is ``9 P V`` model evaluations plus one compiled pass over the patch pixels
 
 The patch is segmented with Otsu's threshold (Hall (2019)) and the connected region at the
 particle's position is measured with the definitions of :func:`skimage.measure.regionprops`
-(compiled, :func:`_measure_kernel`; the NumPy / scikit-image steps of :func:`_measure_one`
+(compiled, :func:`plenoptrack.locate._shape_kernels.measure_kernel`; the NumPy /
+scikit-image steps of :func:`_measure_one`
 are the reference it is tested against, and the fallback where the particle's position
 misses the region). Two area estimators:
 
@@ -46,13 +47,13 @@ from __future__ import annotations
 
 import numpy as np
 import pandas as pd
-from numba import njit, prange
 from scipy.spatial import cKDTree
 
-from plenoptrack.calibration.model import LightFieldModel
+from plenoptrack._shared.regions import eccentricity, principal_moments
+from plenoptrack.calibration.models.base import LightFieldModel
 from plenoptrack.errors import PlenoptrackError
-from plenoptrack.lightfield.refocus import bilinear_acc
 from plenoptrack.lightfield.views import Views
+from plenoptrack.locate import _shape_kernels as kernels
 
 __all__ = [
     "DEFAULT_METHOD",
@@ -83,52 +84,6 @@ CONTRAST_MARGIN_PX = 3
 #: sigmas and this fraction of the background level to count as a particle.
 MIN_CONTRAST_SIGMA = 6.0
 MIN_CONTRAST = 0.1
-
-
-@njit(parallel=True, cache=True)
-def _patch_kernel(images, view_idx, n_used, node_col, node_row, half, start,
-                  min_frac, out):  # pragma: no cover - numba
-    """Refocused patches, all particles at once.
-
-    images (V, R, C) float32; view_idx (P, K) int64 views of each particle (first n_used[p]
-    valid); node_col / node_row (P, K, 9) fractional view pixel of the 3x3 projection nodes
-    (node a*3+b at patch offsets (row a-1, col b-1) * half); half (P,) half-width in px;
-    start (P,) offset of each particle's (2 half + 1)**2 block in the flat ``out``.
-    """
-    n_p = view_idx.shape[0]
-    for p in prange(n_p):
-        k = half[p]
-        n = 2 * k + 1
-        nu = n_used[p]
-        need = max(min_frac * nu, 1e-9)
-        for i in range(n):
-            eta = (i - k) / k if k > 0 else 0.0
-            ly0 = 0.5 * eta * (eta - 1.0)
-            ly1 = 1.0 - eta * eta
-            ly2 = 0.5 * eta * (eta + 1.0)
-            for j in range(n):
-                xi = (j - k) / k if k > 0 else 0.0
-                lx0 = 0.5 * xi * (xi - 1.0)
-                lx1 = 1.0 - xi * xi
-                lx2 = 0.5 * xi * (xi + 1.0)
-                num = 0.0
-                den = 0.0
-                for q in range(nu):
-                    m = view_idx[p, q]
-                    x = 0.0
-                    y = 0.0
-                    for a in range(3):
-                        wa = ly0 if a == 0 else (ly1 if a == 1 else ly2)
-                        for b in range(3):
-                            wb = lx0 if b == 0 else (lx1 if b == 1 else lx2)
-                            w = wa * wb
-                            x += w * node_col[p, q, a * 3 + b]
-                            y += w * node_row[p, q, a * 3 + b]
-                    nn, dd = bilinear_acc(images, m, x, y, 1.0)
-                    if dd > 0.5:  # most of the bilinear footprint is valid
-                        num += nn / dd
-                        den += 1.0
-                out[start[p] + i * n + j] = num / den if den >= need and den > 0 else np.nan
 
 
 class Patches:
@@ -164,28 +119,85 @@ class Patches:
         return self.flat[s:s + n * n].reshape(n, n)
 
 
-def _check_inputs(views: Views, xyz, used, size_mm) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def measure_shapes(
+    views: Views,
+    model: LightFieldModel,
+    xyz: np.ndarray,
+    used: np.ndarray,
+    *,
+    size_mm: np.ndarray | float,
+    dark: bool = True,
+    pixel_mm: np.ndarray | float | None = None,
+    method: str = DEFAULT_METHOD,
+    max_dz_mm: float = np.inf,
+) -> pd.DataFrame:
+    """In-plane size and shape of particles from refocused patches (Hall (2019) Table 15, end).
+
+    Parameters
+    ----------
+    views : Views
+        Perspective views (white-normalised for the integrated contrast to be exact).
+    model : LightFieldModel
+        Calibration, ``(s, t) = model.project((X, Y, Z), (u, v))``.
+    xyz : (P, 3)
+        Particle positions, target frame, mm.
+    used : (P, n_views) bool
+        Views where each particle was found (only these are refocused).
+    size_mm : (P,) or float
+        Half-width of each patch, mm: from the largest bounding box the particle had in a
+        view, enlarged so that background shows on all sides.
+    dark : bool
+        True (default): dark particles on a bright background (backlit, opaque); False:
+        bright particles on a dark background.
+    pixel_mm : (P,) or float, optional
+        Patch pixel size in object space, mm (default: the view pixel in object space,
+        see :func:`refocus_patches`).
+    method : {"contrast", "otsu"}
+        Area estimator (module docstring). Default ``"contrast"``.
+    max_dz_mm : float
+        Neighbouring particles (of this table) within this depth difference, mm, whose
+        in-plane position falls near the patch split it: pixels nearer (in X, Y) to a
+        neighbour's centre than to the particle's are not the particle's (default: every
+        neighbour, whatever its depth). This separates touching particles that blur into one
+        thresholded region.
+
+    Returns
+    -------
+    DataFrame
+        One row per particle, in input order, columns :data:`SHAPE_COLUMNS`:
+        ``area_mm2`` (in-plane area, mm^2), ``diameter_mm`` (equivalent diameter
+        ``sqrt(4 A / pi)``), ``major_mm``, ``minor_mm`` (axes of the ellipse with the
+        region's second moments, mm), ``eccentricity`` (0 circle .. 1 line),
+        ``orientation_deg`` (angle of the major axis from the target frame's +X axis towards
+        +Y, degrees in (-90, 90]; +Y is the image row direction, so on an image displayed
+        with rows downwards positive angles turn clockwise). A row is NaN when the particle
+        cannot be measured (no views, no valid patch, no region at its position).
+
+    References
+    ----------
+    .. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
+       from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
+       University, 2019.
+    """
+    if method not in METHODS:
+        raise PlenoptrackError(f"unknown shape method {method!r}; choose one of {METHODS}")
+    patches = refocus_patches(views, model, xyz, used, size_mm=size_mm, pixel_mm=pixel_mm)
+    out = np.full((len(patches), len(SHAPE_COLUMNS)), np.nan)
     xyz = np.asarray(xyz, dtype=float)
-    if xyz.ndim != 2 or xyz.shape[1] != 3:
-        raise PlenoptrackError(f"particle positions must be (P, 3) mm, got {xyz.shape}")
-    p = len(xyz)
-    used = np.asarray(used)
-    if used.shape != (p, views.n_views):
-        raise PlenoptrackError(f"used must be (P, n_views) = ({p}, {views.n_views}) booleans, "
-                               f"got {used.shape}")
-    used = used.astype(bool)
-    size = np.broadcast_to(np.asarray(size_mm, dtype=float), (p,)).copy() if p else np.zeros(0)
-    if p and (not np.all(np.isfinite(size[np.isfinite(xyz).all(axis=1)]))
-              or np.any(size[np.isfinite(size)] <= 0)):
-        raise PlenoptrackError("patch half-widths size_mm must be positive finite numbers")
-    return xyz, used, size
-
-
-def local_magnification(model: LightFieldModel, xyz: np.ndarray) -> np.ndarray:
-    """``sqrt(|det d(s, t)/d(X, Y)|)`` through the aperture centre at each point ``(P,)``:
-    the local lateral magnification from the object (target frame) to the microlens plane."""
-    j = model.jacobian(xyz, np.zeros((1, 2)))
-    return np.sqrt(np.abs(j[:, 0, 0] * j[:, 1, 1] - j[:, 0, 1] * j[:, 1, 0]))
+    good = np.flatnonzero(patches.half_px > 0)
+    if len(good) == 0:
+        return pd.DataFrame(out, columns=SHAPE_COLUMNS)
+    tree = cKDTree(xyz[good, :2])
+    reach = patches.half_px[good] * patches.pixel_mm[good] * np.sqrt(2.0)
+    for gi, i in enumerate(good):
+        n = 2 * int(patches.half_px[i]) + 1
+        h = float(patches.pixel_mm[i])
+        near = [good[q] for q in tree.query_ball_point(xyz[i, :2], 2.0 * reach[gi]) if q != gi]
+        dz = np.abs(xyz[near, 2] - xyz[i, 2]) if near else np.zeros(0)
+        close = [q for q, d in zip(near, dz, strict=True) if d <= max_dz_mm]
+        foreign = _neighbour_mask(n, h, xyz[close, :2] - xyz[i, :2]) if close else None
+        out[i] = _measure_fast(patches[i], h, bool(dark), method, foreign)
+    return pd.DataFrame(out, columns=SHAPE_COLUMNS)
 
 
 def refocus_patches(
@@ -273,51 +285,36 @@ def refocus_patches(
     start = np.concatenate([[0], np.cumsum(n_px)[:-1]]).astype(np.int64)
     flat = np.empty(int(n_px.sum()), dtype=np.float32)
     images = np.ascontiguousarray(views.images, dtype=np.float32)
-    _patch_kernel(images, view_idx, n_used, node_col, node_row, half, start,
-                  float(MIN_VIEW_FRACTION), flat)
+    kernels.patch_kernel(images, view_idx, n_used, node_col, node_row, half, start,
+                         float(MIN_VIEW_FRACTION), flat)
     return Patches(flat, half, pix, start)
 
 
-def _orientation_deg(sk_orientation: float) -> float:
-    """skimage's angle (rows axis towards columns) -> angle from +X (columns) towards +Y
-    (rows), degrees in (-90, 90]."""
-    a = 90.0 - np.degrees(sk_orientation)
-    if a > 90.0:
-        a -= 180.0
-    return float(a)
+def local_magnification(model: LightFieldModel, xyz: np.ndarray) -> np.ndarray:
+    """``sqrt(|det d(s, t)/d(X, Y)|)`` through the aperture centre at each point ``(P,)``:
+    the local lateral magnification from the object (target frame) to the microlens plane."""
+    j = model.jacobian(xyz, np.zeros((1, 2)))
+    return np.sqrt(np.abs(j[:, 0, 0] * j[:, 1, 1] - j[:, 0, 1] * j[:, 1, 0]))
 
 
-def _neighbour_mask(n: int, h: float, offsets: np.ndarray) -> np.ndarray | None:
-    """Pixels of an ``n x n`` patch (pixel ``h`` mm, centre at the particle) nearer to one
-    of the neighbours at in-plane ``offsets`` (K, 2) mm (X, Y) than to the particle."""
-    if len(offsets) == 0:
-        return None
-    k = n // 2
-    c = (np.arange(n) - k) * h
-    x, y = c[None, :], c[:, None]
-    own = x * x + y * y
-    mask = np.zeros((n, n), dtype=bool)
-    for ox, oy in offsets:
-        mask |= (x - ox) ** 2 + (y - oy) ** 2 < own
-    return mask
-
-
-def _axes(region: np.ndarray) -> tuple[float, float, float, float]:
-    """Major and minor axis lengths (px), eccentricity and orientation (rad, skimage's
-    convention) of a binary region: the definitions of ``skimage.measure.regionprops``
-    (``axis_major_length = 4 sqrt(l1)`` of the inertia tensor's eigenvalues, ...),
-    without building a region object per particle."""
-    rr, cc = np.nonzero(region)
-    dr, dc = rr - rr.mean(), cc - cc.mean()
-    a, b, c = float(np.mean(dc * dc)), -float(np.mean(dr * dc)), float(np.mean(dr * dr))
-    tr, disc = 0.5 * (a + c), float(np.sqrt(0.25 * (a - c) ** 2 + b * b))
-    l1, l2 = tr + disc, max(tr - disc, 0.0)
-    ecc = float(np.sqrt(1.0 - l2 / l1)) if l1 > 0 else 0.0
-    if a - c == 0:
-        orient = np.pi / 4 if b < 0 else -np.pi / 4
-    else:
-        orient = 0.5 * float(np.arctan2(-2.0 * b, c - a))
-    return 4.0 * float(np.sqrt(l1)), 4.0 * float(np.sqrt(l2)), ecc, orient
+def _measure_fast(patch: np.ndarray, h: float, dark: bool, method: str,
+                  foreign: np.ndarray | None = None) -> np.ndarray:
+    """:func:`_measure_one` through the compiled
+    :func:`plenoptrack.locate._shape_kernels.measure_kernel` (the same
+    steps; its Otsu histogram is binned in double precision), falling back to
+    :func:`_measure_one` where the particle's position is not on the thresholded
+    region."""
+    res = np.empty(6)
+    fg = np.zeros(patch.shape, dtype=bool) if foreign is None else foreign
+    status = kernels.measure_kernel(np.ascontiguousarray(patch, dtype=np.float64), fg,
+                                    float(h), bool(dark), method == "contrast",
+                                    CONTRAST_MARGIN_PX, MIN_CONTRAST_SIGMA, MIN_CONTRAST, res)
+    if status == 2:
+        return _measure_one(patch, h, dark, method, foreign)
+    if status == 1:
+        return np.full(len(SHAPE_COLUMNS), np.nan)
+    res[5] = _orientation_deg(res[5])
+    return res
 
 
 def _measure_one(patch: np.ndarray, h: float, dark: bool, method: str,
@@ -399,254 +396,57 @@ def _measure_one(patch: np.ndarray, h: float, dark: bool, method: str,
     return np.array([area, diameter, major, minor, ecc, orient])
 
 
-@njit(cache=True)
-def _otsu(vals):  # pragma: no cover - numba
-    """Otsu's threshold of ``vals`` on a 256-bin histogram over their range (as
-    :func:`skimage.filters.threshold_otsu`: the centre of the bin that maximises the
-    between-class variance)."""
-    nb = 256
-    lo = vals.min()
-    hi = vals.max()
-    counts = np.zeros(nb)
-    scale = nb / (hi - lo)
-    for v in vals:
-        i = int((v - lo) * scale)
-        counts[min(max(i, 0), nb - 1)] += 1.0
-    width = (hi - lo) / nb
-    centres = lo + (np.arange(nb) + 0.5) * width
-    w1 = np.cumsum(counts)
-    s1 = np.cumsum(counts * centres)
-    best = -1.0
-    idx = 0
-    tot_w = w1[-1]
-    tot_s = s1[-1]
-    for i in range(nb - 1):
-        w2 = tot_w - w1[i]
-        m1 = s1[i] / w1[i]
-        m2 = (tot_s - s1[i]) / w2
-        var = w1[i] * w2 * (m1 - m2) ** 2
-        if var > best:
-            best = var
-            idx = i
-    return centres[idx]
-
-
-@njit(cache=True)
-def _dilate_l1(mask, radius):  # pragma: no cover - numba
-    """``scipy.ndimage.binary_dilation(mask, iterations=radius)`` (the cross structure
-    iterated: every pixel within L1 distance ``radius`` of a set pixel)."""
-    n_r, n_c = mask.shape
-    out = np.zeros_like(mask)
-    for r in range(n_r):
-        for c in range(n_c):
-            if not mask[r, c]:
-                continue
-            for dr in range(-radius, radius + 1):
-                rr = r + dr
-                if rr < 0 or rr >= n_r:
-                    continue
-                rem = radius - abs(dr)
-                for dc in range(-rem, rem + 1):
-                    cc = c + dc
-                    if 0 <= cc < n_c:
-                        out[rr, cc] = True
-    return out
-
-
-@njit(cache=True)
-def _measure_kernel(patch, foreign, h, dark, contrast, margin, min_sigma, min_contrast,
-                    out):  # pragma: no cover - numba
-    """:func:`_measure_one` compiled. Writes ``out`` (area, diameter, major, minor,
-    eccentricity, skimage orientation in rad) and returns 0 (measured), 1 (not a
-    particle: NaN) or 2 (the centre pixel is not in the thresholded region: the caller
-    measures it with :func:`_measure_one`, which looks for the nearest region)."""
-    n = patch.shape[0]
-    flat = patch.ravel()
-    fin = np.isfinite(patch)
-    if fin.sum() < 9:
-        return 1
-    vals = flat[fin.ravel()]
-    lo, hi = vals.min(), vals.max()
-    if hi - lo <= 1e-6 * max(abs(hi), 1e-12):
-        return 1
-    thr = _otsu(vals)
-    binary = np.zeros((n, n), dtype=np.bool_)
-    for r in range(n):
-        for c in range(n):
-            if fin[r, c] and not foreign[r, c]:
-                v = patch[r, c]
-                binary[r, c] = v < thr if dark else v > thr
-    k = n // 2
-    if not binary[k, k]:
-        return 2
-    # the 8-connected region at the centre
-    region = np.zeros((n, n), dtype=np.bool_)
-    stack = np.empty(n * n, dtype=np.int64)
-    stack[0] = k * n + k
-    region[k, k] = True
-    top = 1
-    while top > 0:
-        top -= 1
-        r, c = divmod(stack[top], n)
-        for dr in (-1, 0, 1):
-            for dc in (-1, 0, 1):
-                rr, cc = r + dr, c + dc
-                if 0 <= rr < n and 0 <= cc < n and binary[rr, cc] and not region[rr, cc]:
-                    region[rr, cc] = True
-                    stack[top] = rr * n + cc
-                    top += 1
-    back_px = fin & ~_dilate_l1(binary, margin)
-    if back_px.sum() < 5:
-        back_px = fin & ~binary
-    if back_px.sum() < 3:
-        return 1
-    back = flat[back_px.ravel()]
-    bg = np.median(back)
-    sigma = 1.4826 * np.median(np.abs(back - bg))
-    inside = flat[region.ravel()]
-    extreme = inside.min() if dark else inside.max()
-    depth = bg - extreme if dark else extreme - bg
-    if not depth > max(min_sigma * sigma, min_contrast * abs(bg)):
-        return 1
-    # second moments of the region (_axes)
+def _axes(region: np.ndarray) -> tuple[float, float, float, float]:
+    """Major and minor axis lengths (px), eccentricity and orientation (rad, skimage's
+    convention) of a binary region: the definitions of ``skimage.measure.regionprops``
+    (``axis_major_length = 4 sqrt(l1)`` of the inertia tensor's eigenvalues, ...),
+    without building a region object per particle."""
     rr, cc = np.nonzero(region)
-    cnt = len(rr)
-    dr = rr - rr.mean()
-    dc = cc - cc.mean()
-    a, b, cq = np.mean(dc * dc), -np.mean(dr * dc), np.mean(dr * dr)
-    tr, disc = 0.5 * (a + cq), np.sqrt(0.25 * (a - cq) ** 2 + b * b)
-    l1, l2 = tr + disc, max(tr - disc, 0.0)
-    ecc = np.sqrt(1.0 - l2 / l1) if l1 > 0 else 0.0
-    if a - cq == 0:
-        orient = np.pi / 4 if b < 0 else -np.pi / 4
-    else:
-        orient = 0.5 * np.arctan2(-2.0 * b, cq - a)
-    major, minor = 4.0 * np.sqrt(l1) * h, 4.0 * np.sqrt(l2) * h
-    if not contrast:
-        area = cnt * h * h
-    else:
-        if dark:
-            if not bg > 0:
-                return 1
-        elif not extreme > bg:
-            return 1
-        others = _dilate_l1(binary & ~region, 1)
-        window = _dilate_l1(region, margin) & ~others & fin & ~foreign
-        v = flat[window.ravel()]
-        tot = np.sum(1.0 - v / bg) if dark else np.sum((v - bg) / (extreme - bg))
-        area = tot * h * h
-        if not area > 0:
-            return 1
-        ell = 0.25 * np.pi * major * minor
-        if ell > 0:
-            f = np.sqrt(area / ell)
-            major, minor = major * f, minor * f
-        else:  # one-pixel-wide region: axes from the area alone
-            major = minor = np.sqrt(4.0 * area / np.pi)
-    out[0] = area
-    out[1] = np.sqrt(4.0 * area / np.pi)
-    out[2] = major
-    out[3] = minor
-    out[4] = ecc
-    out[5] = orient
-    return 0
+    dr, dc = rr - rr.mean(), cc - cc.mean()
+    mu_rr, mu_cc = float(np.mean(dr * dr)), float(np.mean(dc * dc))
+    mu_rc = float(np.mean(dr * dc))
+    l1, l2 = principal_moments(mu_rr, mu_cc, mu_rc)
+    ecc = float(eccentricity(l1, l2))
+    orient = float(kernels.skimage_orientation.py_func(mu_rr, mu_cc, mu_rc))
+    return 4.0 * float(np.sqrt(l1)), 4.0 * float(np.sqrt(l2)), ecc, orient
 
 
-def _measure_fast(patch: np.ndarray, h: float, dark: bool, method: str,
-                  foreign: np.ndarray | None = None) -> np.ndarray:
-    """:func:`_measure_one` through the compiled :func:`_measure_kernel` (the same
-    steps; its Otsu histogram is binned in double precision), falling back to
-    :func:`_measure_one` where the particle's position is not on the thresholded
-    region."""
-    res = np.empty(6)
-    fg = np.zeros(patch.shape, dtype=bool) if foreign is None else foreign
-    status = _measure_kernel(np.ascontiguousarray(patch, dtype=np.float64), fg, float(h),
-                             bool(dark), method == "contrast", CONTRAST_MARGIN_PX,
-                             MIN_CONTRAST_SIGMA, MIN_CONTRAST, res)
-    if status == 2:
-        return _measure_one(patch, h, dark, method, foreign)
-    if status == 1:
-        return np.full(len(SHAPE_COLUMNS), np.nan)
-    res[5] = _orientation_deg(res[5])
-    return res
+def _orientation_deg(sk_orientation: float) -> float:
+    """skimage's angle (rows axis towards columns) -> angle from +X (columns) towards +Y
+    (rows), degrees in (-90, 90]."""
+    a = 90.0 - np.degrees(sk_orientation)
+    if a > 90.0:
+        a -= 180.0
+    return float(a)
 
 
-def measure_shapes(
-    views: Views,
-    model: LightFieldModel,
-    xyz: np.ndarray,
-    used: np.ndarray,
-    *,
-    size_mm: np.ndarray | float,
-    dark: bool = True,
-    pixel_mm: np.ndarray | float | None = None,
-    method: str = DEFAULT_METHOD,
-    max_dz_mm: float = np.inf,
-) -> pd.DataFrame:
-    """In-plane size and shape of particles from refocused patches (Hall (2019) Table 15, end).
+def _neighbour_mask(n: int, h: float, offsets: np.ndarray) -> np.ndarray | None:
+    """Pixels of an ``n x n`` patch (pixel ``h`` mm, centre at the particle) nearer to one
+    of the neighbours at in-plane ``offsets`` (K, 2) mm (X, Y) than to the particle."""
+    if len(offsets) == 0:
+        return None
+    k = n // 2
+    c = (np.arange(n) - k) * h
+    x, y = c[None, :], c[:, None]
+    own = x * x + y * y
+    mask = np.zeros((n, n), dtype=bool)
+    for ox, oy in offsets:
+        mask |= (x - ox) ** 2 + (y - oy) ** 2 < own
+    return mask
 
-    Parameters
-    ----------
-    views : Views
-        Perspective views (white-normalised for the integrated contrast to be exact).
-    model : LightFieldModel
-        Calibration, ``(s, t) = model.project((X, Y, Z), (u, v))``.
-    xyz : (P, 3)
-        Particle positions, target frame, mm.
-    used : (P, n_views) bool
-        Views where each particle was found (only these are refocused).
-    size_mm : (P,) or float
-        Half-width of each patch, mm: from the largest bounding box the particle had in a
-        view, enlarged so that background shows on all sides.
-    dark : bool
-        True (default): dark particles on a bright background (backlit, opaque); False:
-        bright particles on a dark background.
-    pixel_mm : (P,) or float, optional
-        Patch pixel size in object space, mm (default: the view pixel in object space,
-        see :func:`refocus_patches`).
-    method : {"contrast", "otsu"}
-        Area estimator (module docstring). Default ``"contrast"``.
-    max_dz_mm : float
-        Neighbouring particles (of this table) within this depth difference, mm, whose
-        in-plane position falls near the patch split it: pixels nearer (in X, Y) to a
-        neighbour's centre than to the particle's are not the particle's (default: every
-        neighbour, whatever its depth). This separates touching particles that blur into one
-        thresholded region.
 
-    Returns
-    -------
-    DataFrame
-        One row per particle, in input order, columns :data:`SHAPE_COLUMNS`:
-        ``area_mm2`` (in-plane area, mm^2), ``diameter_mm`` (equivalent diameter
-        ``sqrt(4 A / pi)``), ``major_mm``, ``minor_mm`` (axes of the ellipse with the
-        region's second moments, mm), ``eccentricity`` (0 circle .. 1 line),
-        ``orientation_deg`` (angle of the major axis from the target frame's +X axis towards
-        +Y, degrees in (-90, 90]; +Y is the image row direction, so on an image displayed
-        with rows downwards positive angles turn clockwise). A row is NaN when the particle
-        cannot be measured (no views, no valid patch, no region at its position).
-
-    References
-    ----------
-    .. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
-       from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
-       University, 2019.
-    """
-    if method not in METHODS:
-        raise PlenoptrackError(f"unknown shape method {method!r}; choose one of {METHODS}")
-    patches = refocus_patches(views, model, xyz, used, size_mm=size_mm, pixel_mm=pixel_mm)
-    out = np.full((len(patches), len(SHAPE_COLUMNS)), np.nan)
+def _check_inputs(views: Views, xyz, used, size_mm) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     xyz = np.asarray(xyz, dtype=float)
-    good = np.flatnonzero(patches.half_px > 0)
-    if len(good) == 0:
-        return pd.DataFrame(out, columns=SHAPE_COLUMNS)
-    tree = cKDTree(xyz[good, :2])
-    reach = patches.half_px[good] * patches.pixel_mm[good] * np.sqrt(2.0)
-    for gi, i in enumerate(good):
-        n = 2 * int(patches.half_px[i]) + 1
-        h = float(patches.pixel_mm[i])
-        near = [good[q] for q in tree.query_ball_point(xyz[i, :2], 2.0 * reach[gi]) if q != gi]
-        dz = np.abs(xyz[near, 2] - xyz[i, 2]) if near else np.zeros(0)
-        close = [q for q, d in zip(near, dz, strict=True) if d <= max_dz_mm]
-        foreign = _neighbour_mask(n, h, xyz[close, :2] - xyz[i, :2]) if close else None
-        out[i] = _measure_fast(patches[i], h, bool(dark), method, foreign)
-    return pd.DataFrame(out, columns=SHAPE_COLUMNS)
+    if xyz.ndim != 2 or xyz.shape[1] != 3:
+        raise PlenoptrackError(f"particle positions must be (P, 3) mm, got {xyz.shape}")
+    p = len(xyz)
+    used = np.asarray(used)
+    if used.shape != (p, views.n_views):
+        raise PlenoptrackError(f"used must be (P, n_views) = ({p}, {views.n_views}) booleans, "
+                               f"got {used.shape}")
+    used = used.astype(bool)
+    size = np.broadcast_to(np.asarray(size_mm, dtype=float), (p,)).copy() if p else np.zeros(0)
+    if p and (not np.all(np.isfinite(size[np.isfinite(xyz).all(axis=1)]))
+              or np.any(size[np.isfinite(size)] <= 0)):
+        raise PlenoptrackError("patch half-widths size_mm must be positive finite numbers")
+    return xyz, used, size

@@ -1,7 +1,8 @@
-"""Microlens grid: data structure (:mod:`.grid`) and calibration from a white image
-(:mod:`.calibrate`)."""
+"""Microlens grid: the data structure (:mod:`.grid`) and its calibration from a white
+image (:mod:`.white`, the orchestrator; :mod:`.lattice` finds and fits the lattice,
+:mod:`.centroids` measures the micro-images)."""
 
-from plenoptrack.mla.calibrate import calibrate_white
-from plenoptrack.mla.grid import MicrolensGrid
+from plenoptrack.mla.grid import N_POLY, MicrolensGrid, poly_terms
+from plenoptrack.mla.white import calibrate_white
 
-__all__ = ["MicrolensGrid", "calibrate_white"]
+__all__ = ["N_POLY", "MicrolensGrid", "calibrate_white", "poly_terms"]

@@ -16,7 +16,9 @@ Usage::
 Image counts: a white (radiance 1) unvignetted pixel reads ``exposure`` (default 0.7) of the
 full scale ``2**bit_depth - 1``; ``noise=True`` adds Poisson photon noise on electrons
 (``camera.sensor.full_well_e``), read noise and quantisation. Frames and light-field
-conventions: ``docs/conventions.md`` and :mod:`plenoptrack.simulate.geometry`.
+conventions: ``docs/conventions.md`` and :mod:`plenoptrack.simulate.geometry`. Running the
+pipeline on simulated images and scoring it against the truth is
+:mod:`plenoptrack.evaluate`'s work; the simulator itself runs no pipeline stage.
 """
 
 from plenoptrack.simulate.geometry import Pose, Rig, ideal_grid, micro_image_centres

@@ -6,24 +6,35 @@ microlens plane, ``(s, t) = project((X, Y, Z), (u, v))``, and everything else --
 light field -> object (triangulation with outlier rejection, Hall (2019) Table 14), covariance,
 saving and loading -- is done once, here, on top of ``project`` and its Jacobian.
 
-Coordinates: ``X, Y, Z`` mm in the target (world) frame of DESIGN.md (X with image
-columns, Y with image rows, Z away from the camera, Z = manifest depth); ``u, v`` mm on
-the main-lens aperture plane; ``s, t`` mm on the microlens plane (docs/conventions.md).
+Coordinates (``docs/conventions.md``): ``X, Y, Z`` mm in the target (world) frame (X
+with image columns, Y with image rows, Z away from the camera, Z = manifest depth);
+``u, v`` mm on the main-lens aperture plane; ``s, t`` mm on the microlens plane.
 
 Triangulation is batched: ``P`` points with up to ``V`` observations each are solved
 together by a vectorised Levenberg-Marquardt (3 unknowns per point, analytic or
 central-difference Jacobian), so thousands of particles cost milliseconds, not seconds.
+
+References
+----------
+.. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
+   from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
+   University, 2019.
 """
 
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
 from plenoptrack.errors import PlenoptrackError
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+    from plenoptrack.camera import Camera
 
 __all__ = ["BatchTriangulation", "LightFieldModel", "Triangulation"]
 
@@ -108,17 +119,60 @@ class LightFieldModel(ABC):
     """A volumetric calibration: ``(s, t) = project((X, Y, Z), (u, v))``.
 
     Subclasses implement :meth:`project`, :meth:`_params` / :meth:`_from_params`
-    (serialisation of their own parameters) and may override :meth:`jacobian`
-    (default: central differences) and :meth:`initial_guess`. They set ``method`` and
-    ``volume`` (the ``(3, 2)`` min/max of the calibrated X, Y, Z, mm).
+    (serialisation of their own parameters) and, to be fitted by the calibration
+    pipeline, :meth:`fit_dots`; they may override :meth:`jacobian` (default: central
+    differences) and :meth:`initial_guess`. They set ``method`` (the name in
+    :data:`plenoptrack.defaults.CALIBRATION_METHODS`), the class flags below that say how
+    the calibration pipeline treats them, and ``volume`` (the ``(3, 2)`` min/max of the
+    calibrated X, Y, Z, mm).
     """
 
     method: ClassVar[str] = ""
+    #: The fit needs the nominal main-lens optics (camera ``[main_lens]``: focal length
+    #: and magnification).
+    needs_optics: ClassVar[bool] = False
+    #: The fit takes dot positions measured in focal stacks (the VDW input of Hall (2019)
+    #: Chapter III.B.ii), not only the per-view dot observations.
+    needs_focal_stacks: ClassVar[bool] = False
+    #: A polynomial of selectable order (1-4), which needs more than ``order + 1`` target
+    #: depths.
+    has_order: ClassVar[bool] = False
+    #: ``order="auto"`` may choose the order by held-out error (else it is 3).
+    auto_order: ClassVar[bool] = False
+    #: Fitted to the ``(s, t)`` observations themselves: one re-fit without gross
+    #: mis-detections (residual above 5 robust sigma) is worth it.
+    robust_refit: ClassVar[bool] = False
     #: (3, 2) [[Xmin, Xmax], [Ymin, Ymax], [Zmin, Zmax]] of the calibration data, mm
     volume: np.ndarray
     #: optional (n, 2) table: aperture radius |(u, v)| mm -> (s, t) scatter mm (per
     #: coordinate) of the calibration residuals; weights the triangulation
     noise: np.ndarray | None = None
+    #: observations left out of the fit as gross mis-detections (``robust_refit``)
+    n_dropped: int = 0
+
+    # ------------------------------------------------------------------ fitting
+    @classmethod
+    def fit_dots(cls, xyz: np.ndarray, uv: np.ndarray, st: np.ndarray, *, order: int,
+                 camera: Camera | None, stack_dots: pd.DataFrame | None = None
+                 ) -> LightFieldModel:
+        """Fit the method to dot observations (the one call through which
+        :func:`plenoptrack.calibration.fit_model` fits every method).
+
+        Parameters
+        ----------
+        xyz : (N, 3)
+            Known dot positions, target frame, mm.
+        uv, st : (N, 2)
+            Aperture coordinates of the views and measured microlens-plane positions, mm.
+        order : int
+            Polynomial order (ignored unless ``has_order``).
+        camera : Camera or None
+            Nominal optics (required when ``needs_optics``).
+        stack_dots : DataFrame, optional
+            Focal-stack dot positions ``x_mm, y_mm, z_mm, X_mm, Y_mm, Z_mm`` (required
+            when ``needs_focal_stacks``).
+        """
+        raise NotImplementedError(f"{cls.__name__} cannot be fitted to dot observations")
 
     # ------------------------------------------------------------------ mapping
     @abstractmethod
@@ -390,7 +444,7 @@ class LightFieldModel(ABC):
     @staticmethod
     def from_dict(d: dict[str, Any]) -> LightFieldModel:
         """Rebuild any registered method from :meth:`to_dict` output."""
-        from plenoptrack.calibration import registry
+        from plenoptrack.calibration.models import registry  # its classes import this one
 
         try:
             cls = registry.METHODS[d["method"]]

@@ -1,13 +1,16 @@
-"""Whole simulated experiments: a calibrated rig, and particle results scored against truth.
+"""Evaluating the pipeline against simulated truth: a calibrated rig, and particle
+results scored against the simulator's spheres.
 
-These tie the simulator to the pipeline so that tests, benchmarks and experiment planning
-use one mechanism:
+These tie the simulator (:mod:`plenoptrack.simulate`) to the pipeline so that tests,
+benchmarks and experiment planning use one mechanism:
 
 * :func:`simulated_calibration` renders a white image and a dot-card traverse with the
   rig's pose, finds the microlens grid in the white image and fits a volumetric
   calibration -- what a user does in the lab, on known optics.
 * :func:`score_particles` matches located particles to the simulator's spheres and
   reports yield, ghosts and the error statistics the issues ask for.
+* :func:`clean_views` and :func:`visible_views` count, per sphere, the views in which its
+  image can be segmented at all (a property of the scene, not of the method).
 """
 
 from __future__ import annotations
@@ -83,8 +86,8 @@ def simulated_calibration(
     choice of origin dot (the card's (0, 0) dot when it is imaged nearest the sensor
     centre, as for an untranslated rig).
     """
-    from plenoptrack.calibration.fit import TargetImage, calibrate
-    from plenoptrack.mla.calibrate import calibrate_white
+    from plenoptrack.calibration import TargetImage, calibrate
+    from plenoptrack.mla import calibrate_white
     from plenoptrack.simulate.render import render
     from plenoptrack.simulate.scenes import DotCard, White
 

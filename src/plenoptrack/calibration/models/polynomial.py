@@ -5,7 +5,14 @@ monomial of total degree ``<= order`` (Hall (2019) Eq. 9 is the 5-input, order-3
 terms; Eq. 6 the 3-input order-3 case: 20 terms). Inputs are normalised to about
 [-1, 1] (centre and half-range of the training data) before the monomials are formed,
 which keeps the least-squares system well conditioned; the condition number of the
-normalised design matrix is reported.
+normalised design matrix is reported. The compiled evaluation kernels are in
+:mod:`._polynomial_kernels`.
+
+References
+----------
+.. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
+   from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
+   University, 2019.
 """
 
 from __future__ import annotations
@@ -15,9 +22,17 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from numba import njit, prange
 
+from plenoptrack.calibration.models._polynomial_kernels import (
+    chain_coef,
+    design_matrix,
+    eval_chain_parallel,
+    eval_chain_serial,
+    eval_jac_generic,
+)
 from plenoptrack.errors import PlenoptrackError
+
+__all__ = ["Polynomial", "PolynomialModel", "check_planes", "exponents"]
 
 
 def check_planes(z_mm: np.ndarray, order: int, what: str) -> None:
@@ -33,7 +48,7 @@ def check_planes(z_mm: np.ndarray, order: int, what: str) -> None:
         raise PlenoptrackError(
             f"an order-{order} {what} needs more than {order + 1} target depths "
             f"(got {n_planes}); with exactly order + 1 the least-squares fit is not "
-            f"over-determined in Z (seed Appendix B)")
+            f"over-determined in Z (Hall (2019) Appendix B)")
 
 
 def exponents(n_in: int, order: int) -> np.ndarray:
@@ -51,207 +66,6 @@ def exponents(n_in: int, order: int) -> np.ndarray:
                 e[k] += 1
             rows.append(e)
     return np.array(rows)
-
-
-@njit(cache=True)
-def _max_degree(exps):  # pragma: no cover - numba
-    """Highest total degree in an exponent table (n_terms, n_in)."""
-    order = 0
-    for k in range(exps.shape[0]):
-        order = max(order, exps[k].sum())
-    return order
-
-
-@njit(cache=True)
-def _row_powers(q_row, order):  # pragma: no cover - numba
-    """``pw[m, e] = q_row[m] ** e`` for e = 0 .. order, shape (n_in, order + 1)."""
-    pw = np.empty((len(q_row), order + 1))
-    for m in range(len(q_row)):
-        pw[m, 0] = 1.0
-        for e in range(1, order + 1):
-            pw[m, e] = pw[m, e - 1] * q_row[m]
-    return pw
-
-
-@njit(cache=True, parallel=True)
-def _eval_jac_generic(q, group, red, exps, inv_scale, n_jac):  # pragma: no cover - numba
-    """Values (N, n_out) and derivatives d out / d in[:n_jac] (N, n_out, n_jac) of
-    polynomials on normalised inputs ``q`` (N, n_in): row r uses the coefficients
-    ``red[group[r]]`` (n_terms, n_out) on the monomials ``exps`` (n_terms, n_in);
-    ``inv_scale`` converts the derivatives back to physical input units. One polynomial
-    for all rows: ``group = 0``, ``red = coef[None]``."""
-    n, n_in = q.shape
-    n_terms = exps.shape[0]
-    n_out = red.shape[2]
-    order = _max_degree(exps)
-    val = np.zeros((n, n_out))
-    jac = np.zeros((n, n_out, n_jac))
-    for r in prange(n):
-        g = group[r]
-        pw = _row_powers(q[r], order)
-        for k in range(n_terms):
-            mono = 1.0
-            for m in range(n_in):
-                mono *= pw[m, exps[k, m]]
-            for o in range(n_out):
-                val[r, o] += mono * red[g, k, o]
-            for c in range(n_jac):
-                e = exps[k, c]
-                if e == 0:
-                    continue
-                dm = e * pw[c, e - 1] * inv_scale[c]
-                for m in range(n_in):
-                    if m != c:
-                        dm *= pw[m, exps[k, m]]
-                for o in range(n_out):
-                    jac[r, o, c] += dm * red[g, k, o]
-    return val, jac
-
-
-def _chain_tables(exps: np.ndarray) -> tuple[np.ndarray, ...] | None:
-    """Evaluation tables of an exponent table (n_terms, n_in) that holds, with every
-    monomial, all its divisors (the full tables of :func:`exponents`), constant first:
-    ``parent[k], var[k]`` with monomial ``k`` = monomial ``parent[k]`` x input ``var[k]``
-    (``parent[k] < k``), and ``didx[k, c], dmul[k, c]``: d monomial k / d input c =
-    ``dmul`` x monomial ``didx`` (``didx = -1`` where it is zero). None when the table
-    is not of that form."""
-    key = (exps.shape, exps.tobytes())
-    hit = _CHAIN_CACHE.get(key)
-    if hit is not None or key in _CHAIN_CACHE:
-        return hit
-    n_terms, n_in = exps.shape
-    lookup = {tuple(e): j for j, e in enumerate(exps.tolist())}
-    parent = np.zeros(n_terms, dtype=np.int64)
-    var = np.zeros(n_terms, dtype=np.int64)
-    didx = np.full((n_terms, n_in), -1, dtype=np.int64)
-    dmul = np.zeros((n_terms, n_in))
-    out: tuple[np.ndarray, ...] | None = (parent, var, didx, dmul)
-    if n_terms == 0 or exps[0].any():
-        out = None
-    else:
-        for k, e in enumerate(exps.tolist()):
-            for c in range(n_in):
-                if e[c] == 0:
-                    continue
-                d = list(e)
-                d[c] -= 1
-                j = lookup.get(tuple(d))
-                if j is None or j >= k:
-                    out = None
-                    break
-                didx[k, c] = j
-                dmul[k, c] = e[c]
-                parent[k], var[k] = j, c  # the last input with a nonzero exponent
-            if out is None:
-                break
-    if len(_CHAIN_CACHE) > 32:
-        _CHAIN_CACHE.clear()
-    _CHAIN_CACHE[key] = out
-    return out
-
-
-_CHAIN_CACHE: dict = {}
-
-
-@njit(cache=True)
-def _chain_coef(red, didx, dmul, inv_scale, n_jac):  # pragma: no cover - numba
-    """Coefficients on the monomials of the values and derivatives together,
-    ``(n_groups, n_terms, n_out * (1 + n_jac))``: entry ``o * (1 + n_jac)`` is
-    ``red[g, k, o]`` (output o), entry ``o * (1 + n_jac) + 1 + c`` the coefficient of
-    monomial k in d out_o / d in_c (physical units: times ``inv_scale[c]``)."""
-    n_g, n_terms, n_out = red.shape
-    nt = 1 + n_jac
-    out = np.zeros((n_g, n_terms, n_out * nt))
-    for g in range(n_g):
-        for k in range(n_terms):
-            for o in range(n_out):
-                out[g, k, o * nt] = red[g, k, o]
-                for c in range(n_jac):
-                    j = didx[k, c]
-                    if j >= 0:
-                        out[g, j, o * nt + 1 + c] += dmul[k, c] * red[g, k, o] * inv_scale[c]
-    return out
-
-
-@njit(cache=True)
-def _chain_rows(q, group, coef, parent, var, mono, out, r0, r1):  # pragma: no cover
-    """Rows ``r0 .. r1 - 1`` of :func:`_eval_chain_parallel` (``mono``: scratch of
-    length n_terms)."""
-    n_terms = parent.shape[0]
-    nt = coef.shape[2]
-    for r in range(r0, r1):
-        g = group[r]
-        mono[0] = 1.0
-        for k in range(1, n_terms):
-            mono[k] = mono[parent[k]] * q[r, var[k]]
-        for k in range(n_terms):
-            m = mono[k]
-            for t in range(nt):
-                out[r, t] += m * coef[g, k, t]
-
-
-@njit(cache=True, parallel=True)
-def _eval_chain_parallel(q, group, coef, parent, var):  # pragma: no cover - numba
-    """``out[r, t] = sum_k monomial_k(q[r]) coef[group[r], k, t]`` with the tables of
-    :func:`_chain_tables` (each monomial one product of an earlier one), rows in
-    blocks of 256 over the threads."""
-    n = q.shape[0]
-    out = np.zeros((n, coef.shape[2]))
-    n_blk = (n + 255) // 256
-    for b in prange(n_blk):
-        mono = np.empty(parent.shape[0])
-        _chain_rows(q, group, coef, parent, var, mono, out, b * 256, min(n, b * 256 + 256))
-    return out
-
-
-@njit(cache=True)
-def _eval_chain_serial(q, group, coef, parent, var):  # pragma: no cover - numba
-    """:func:`_eval_chain_parallel` in the calling thread (small batches: the many
-    Levenberg-Marquardt steps on a few points, where starting the threads costs more
-    than the work and, on a loaded machine, waits for a descheduled worker)."""
-    n = q.shape[0]
-    out = np.zeros((n, coef.shape[2]))
-    _chain_rows(q, group, coef, parent, var, np.empty(parent.shape[0]), out, 0, n)
-    return out
-
-
-#: Rows from which :func:`_eval_jac` evaluates in parallel threads.
-_PARALLEL_ROWS = 16384
-
-
-def _eval_jac(q, group, red, exps, inv_scale, n_jac):
-    """Values (N, n_out) and derivatives d out / d in[:n_jac] (N, n_out, n_jac) of
-    polynomials on normalised inputs ``q`` (N, n_in): row r uses the coefficients
-    ``red[group[r]]`` (n_terms, n_out) on the monomials ``exps`` (n_terms, n_in);
-    ``inv_scale`` converts the derivatives back to physical input units. One polynomial
-    for all rows: ``group = 0``, ``red = coef[None]``."""
-    tab = _chain_tables(exps)
-    if tab is None:
-        return _eval_jac_generic(q, group, red, exps, inv_scale, n_jac)
-    parent, var, didx, dmul = tab
-    n_jac = int(n_jac)
-    coef = _chain_coef(np.ascontiguousarray(red, dtype=np.float64), didx, dmul,
-                       np.ascontiguousarray(inv_scale, dtype=np.float64), n_jac)
-    run = _eval_chain_parallel if len(q) >= _PARALLEL_ROWS else _eval_chain_serial
-    out = run(q, group, coef, parent, var).reshape(len(q), red.shape[2], 1 + n_jac)
-    return np.ascontiguousarray(out[:, :, 0]), np.ascontiguousarray(out[:, :, 1:])
-
-
-@njit(cache=True, parallel=True)
-def _design(q, exps):  # pragma: no cover - numba
-    """Monomials (N, n_terms) of normalised inputs q (N, n_in)."""
-    n, n_in = q.shape
-    n_terms = exps.shape[0]
-    order = _max_degree(exps)
-    out = np.empty((n, n_terms))
-    for r in prange(n):
-        pw = _row_powers(q[r], order)
-        for k in range(n_terms):
-            mono = 1.0
-            for m in range(n_in):
-                mono *= pw[m, exps[k, m]]
-            out[r, k] = mono
-    return out
 
 
 @dataclass
@@ -280,6 +94,9 @@ class Polynomial:
     coef: np.ndarray
     condition_number: float = float("nan")
     rms: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    #: reduced polynomials of the last few fixed tails (:meth:`evaluate_fixed_tail`)
+    _reduced_cache: dict = field(default_factory=dict, init=False, repr=False,
+                                 compare=False)
 
     @property
     def n_in(self) -> int:
@@ -295,7 +112,7 @@ class Polynomial:
     def design(self, x: np.ndarray) -> np.ndarray:
         """Monomials of the normalised inputs, (N, n_terms)."""
         q = np.ascontiguousarray(self.normalise(np.atleast_2d(x)))
-        return _design(q, self.exps)
+        return design_matrix(q, self.exps)
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         """Evaluate at inputs (N, n_in) -> (N, n_out)."""
@@ -312,15 +129,21 @@ class Polynomial:
                          np.ascontiguousarray(self.coef[None], dtype=float), self.exps,
                          1.0 / self.in_scale, k)
 
-    def evaluate_fixed_tail(self, head: np.ndarray, tail: np.ndarray
-                            ) -> tuple[np.ndarray, np.ndarray]:
+    def evaluate_fixed_tail(self, head: np.ndarray, tail: np.ndarray, *,
+                            n_jac: int | None = None, max_groups: int | None = None
+                            ) -> tuple[np.ndarray, np.ndarray] | None:
         """:meth:`evaluate` for inputs ``[head, tail]`` whose trailing inputs ``tail``
         (N, n_tail) take few distinct values (the aperture point of a view): the polynomial
         is reduced once per distinct tail to one in the head inputs, then evaluated with
         the head-input derivatives (N, n_out, n_head). Same result as :meth:`evaluate`
-        with ``jacobian=n_head``, several times faster for 5-input DLFC polynomials."""
+        with ``jacobian=n_head``, several times faster for 5-input DLFC polynomials.
+
+        ``n_jac``: derivatives for the first ``n_jac`` head inputs only (default all;
+        0: values only). ``max_groups``: None is returned when the tails take more
+        distinct values than that (the reduction would not pay)."""
         head = np.atleast_2d(np.asarray(head, dtype=float))
-        return self._eval_fixed_tail(head, tail, head.shape[1])
+        return self._eval_fixed_tail(head, tail, head.shape[1] if n_jac is None else n_jac,
+                                     max_groups)
 
     def _eval_fixed_tail(self, head: np.ndarray, tail: np.ndarray, n_jac: int,
                          max_groups: int | None = None
@@ -351,7 +174,7 @@ class Polynomial:
         each fixed tail (U, n_in - nh), and their exponent table; the last few are kept
         (triangulation evaluates the same views dozens of times)."""
         key = (nh, tails.tobytes())
-        cache = self.__dict__.setdefault("_reduced_cache", {})
+        cache = self._reduced_cache
         if key in cache:
             return cache[key]
         qt = (tails - self.in_centre[nh:]) / self.in_scale[nh:]  # (U, n_tail)
@@ -464,3 +287,73 @@ class PolynomialModel:
     @property
     def condition_number(self) -> float:
         return self.poly.condition_number
+
+
+# ----------------------------------------------------------------------------- evaluation
+
+
+def _chain_tables(exps: np.ndarray) -> tuple[np.ndarray, ...] | None:
+    """Evaluation tables of an exponent table (n_terms, n_in) that holds, with every
+    monomial, all its divisors (the full tables of :func:`exponents`), constant first:
+    ``parent[k], var[k]`` with monomial ``k`` = monomial ``parent[k]`` x input ``var[k]``
+    (``parent[k] < k``), and ``didx[k, c], dmul[k, c]``: d monomial k / d input c =
+    ``dmul`` x monomial ``didx`` (``didx = -1`` where it is zero). None when the table
+    is not of that form."""
+    key = (exps.shape, exps.tobytes())
+    hit = _CHAIN_CACHE.get(key)
+    if hit is not None or key in _CHAIN_CACHE:
+        return hit
+    n_terms, n_in = exps.shape
+    lookup = {tuple(e): j for j, e in enumerate(exps.tolist())}
+    parent = np.zeros(n_terms, dtype=np.int64)
+    var = np.zeros(n_terms, dtype=np.int64)
+    didx = np.full((n_terms, n_in), -1, dtype=np.int64)
+    dmul = np.zeros((n_terms, n_in))
+    out: tuple[np.ndarray, ...] | None = (parent, var, didx, dmul)
+    if n_terms == 0 or exps[0].any():
+        out = None
+    else:
+        for k, e in enumerate(exps.tolist()):
+            for c in range(n_in):
+                if e[c] == 0:
+                    continue
+                d = list(e)
+                d[c] -= 1
+                j = lookup.get(tuple(d))
+                if j is None or j >= k:
+                    out = None
+                    break
+                didx[k, c] = j
+                dmul[k, c] = e[c]
+                parent[k], var[k] = j, c  # the last input with a nonzero exponent
+            if out is None:
+                break
+    if len(_CHAIN_CACHE) > 32:
+        _CHAIN_CACHE.clear()
+    _CHAIN_CACHE[key] = out
+    return out
+
+
+_CHAIN_CACHE: dict = {}
+
+
+#: Rows from which :func:`_eval_jac` evaluates in parallel threads.
+_PARALLEL_ROWS = 16384
+
+
+def _eval_jac(q, group, red, exps, inv_scale, n_jac):
+    """Values (N, n_out) and derivatives d out / d in[:n_jac] (N, n_out, n_jac) of
+    polynomials on normalised inputs ``q`` (N, n_in): row r uses the coefficients
+    ``red[group[r]]`` (n_terms, n_out) on the monomials ``exps`` (n_terms, n_in);
+    ``inv_scale`` converts the derivatives back to physical input units. One polynomial
+    for all rows: ``group = 0``, ``red = coef[None]``."""
+    tab = _chain_tables(exps)
+    if tab is None:
+        return eval_jac_generic(q, group, red, exps, inv_scale, n_jac)
+    parent, var, didx, dmul = tab
+    n_jac = int(n_jac)
+    coef = chain_coef(np.ascontiguousarray(red, dtype=np.float64), didx, dmul,
+                       np.ascontiguousarray(inv_scale, dtype=np.float64), n_jac)
+    run = eval_chain_parallel if len(q) >= _PARALLEL_ROWS else eval_chain_serial
+    out = run(q, group, coef, parent, var).reshape(len(q), red.shape[2], 1 + n_jac)
+    return np.ascontiguousarray(out[:, :, 0]), np.ascontiguousarray(out[:, :, 1:])

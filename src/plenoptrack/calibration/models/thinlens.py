@@ -4,25 +4,36 @@ The thin-lens model uses only what the camera file says -- main-lens focal lengt
 magnification -- to map an object point to the light field (Hall (2019) Eq. 5, inverted by
 :meth:`plenoptrack.camera.ThinLens.object_to_lightfield`). Eq. 5 works in the camera's
 image-aligned frame with ``z`` from the nominal focal plane, while the calibration targets
-define the world frame (DESIGN.md: origin dot, lattice axes, manifest Z). To compare like
-with like, the rigid pose of the target frame in the camera frame (3 rotation angles, 3
-translations) is fitted to the dot observations; nothing else is. Its remaining errors are
-therefore those of the optics model itself: lens distortion, a wrong nominal
+define the world frame (``docs/conventions.md``: origin dot, lattice axes, manifest Z). To
+compare like with like, the rigid pose of the target frame in the camera frame (3 rotation
+angles, 3 translations) is fitted to the dot observations; nothing else is. Its remaining
+errors are therefore those of the optics model itself: lens distortion, a wrong nominal
 magnification or focal length -- what the volumetric calibrations (VDW, DLFC) exist to
 remove (Hall (2019) Chapter III.A).
+
+References
+----------
+.. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
+   from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
+   University, 2019.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from plenoptrack.calibration.model import LightFieldModel
+from plenoptrack.calibration.models.base import LightFieldModel
 from plenoptrack.camera import ThinLens
 from plenoptrack.errors import PlenoptrackError
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+    from plenoptrack.camera import Camera
 
 __all__ = ["ThinLensModel"]
 
@@ -50,6 +61,7 @@ class ThinLensModel(LightFieldModel):
     """
 
     method: ClassVar[str] = "thinlens"
+    needs_optics: ClassVar[bool] = True
     lens: ThinLens
     rotvec: np.ndarray
     translation_mm: np.ndarray
@@ -106,6 +118,16 @@ class ThinLensModel(LightFieldModel):
         sol = least_squares(residual, p0, method="lm", x_scale=np.r_[0.01, 0.01, 0.01,
                                                                      1.0, 1.0, 1.0])
         return cls(lens, sol.x[:3], sol.x[3:], vol)
+
+    @classmethod
+    def fit_dots(cls, xyz: np.ndarray, uv: np.ndarray, st: np.ndarray, *, order: int,
+                 camera: Camera | None, stack_dots: pd.DataFrame | None = None
+                 ) -> ThinLensModel:
+        """:meth:`fit` with the camera's nominal optics (``order`` and ``stack_dots``
+        are not used)."""
+        ml = camera.main_lens
+        return cls.fit(xyz, uv, st, focal_length_mm=ml.focal_length_mm,
+                       magnification=ml.magnification)
 
     def _params(self) -> dict[str, Any]:
         return {"focal_length_mm": self.lens.f, "magnification": self.lens.M,

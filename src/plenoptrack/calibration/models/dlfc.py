@@ -10,18 +10,31 @@ discrepancy is too large.
 
 Units: X, Y, Z in mm (target frame), u, v in mm on the aperture plane, s, t in mm on the
 microlens plane (see docs/conventions.md).
+
+References
+----------
+.. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
+   from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
+   University, 2019.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
-from plenoptrack.calibration.model import LightFieldModel
-from plenoptrack.calibration.polynomial import Polynomial, PolynomialModel, check_planes
+from plenoptrack.calibration.models.base import LightFieldModel
+from plenoptrack.calibration.models.polynomial import Polynomial, PolynomialModel, check_planes
 from plenoptrack.errors import PlenoptrackError
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+    from plenoptrack.camera import Camera
+
+__all__ = ["DLFC"]
 
 
 @dataclass
@@ -46,6 +59,9 @@ class DLFC(PolynomialModel, LightFieldModel):
     """
 
     method: ClassVar[str] = "dlfc"
+    has_order: ClassVar[bool] = True
+    auto_order: ClassVar[bool] = True
+    robust_refit: ClassVar[bool] = True
     poly: Polynomial
     volume: np.ndarray
 
@@ -73,15 +89,22 @@ class DLFC(PolynomialModel, LightFieldModel):
         poly = Polynomial.fit(x, np.asarray(st, dtype=float), order, what="DLFC")
         return cls(poly, np.column_stack([xyz.min(axis=0), xyz.max(axis=0)]))
 
+    @classmethod
+    def fit_dots(cls, xyz: np.ndarray, uv: np.ndarray, st: np.ndarray, *, order: int,
+                 camera: Camera | None = None, stack_dots: pd.DataFrame | None = None
+                 ) -> DLFC:
+        """:meth:`fit` (``camera`` and ``stack_dots`` are not used)."""
+        return cls.fit(xyz, uv, st, order=order)
+
     def project(self, xyz: np.ndarray, uv: np.ndarray) -> np.ndarray:
         """Object points (N, 3) seen through aperture points (N, 2) -> (s, t) (N, 2), mm."""
         xyz = np.atleast_2d(np.asarray(xyz, dtype=float))
         uv = np.atleast_2d(np.asarray(uv, dtype=float))
         n = max(len(xyz), len(uv))
         if n >= 2048:  # many points through few views: reduce the polynomial per view
-            out = self.poly._eval_fixed_tail(np.broadcast_to(xyz, (n, 3)),
-                                             np.broadcast_to(uv, (n, 2)), 0,
-                                             max_groups=n // 8)
+            out = self.poly.evaluate_fixed_tail(np.broadcast_to(xyz, (n, 3)),
+                                                np.broadcast_to(uv, (n, 2)), n_jac=0,
+                                                max_groups=n // 8)
             if out is not None:
                 return out[0]
         x = np.column_stack([np.broadcast_to(xyz, (n, 3)), np.broadcast_to(uv, (n, 2))])

@@ -1,0 +1,245 @@
+"""Triangulating particles and adding their missing images (Hall (2019) Tables 14-15).
+
+* :func:`triangulate` -- (re-)triangulate particles through the volumetric calibration;
+  the images the rejection of discrepant views drops return to the pool (Table 14);
+* :func:`find_missing_images` -- for the particles not seen in every view, the free
+  images near their predicted ``(s, t)`` in the views they lack (Table 15); it changes
+  nothing, :meth:`Additions.apply` adds them;
+* :func:`attach_free` -- both, repeated while images are added;
+* :func:`confidence` -- a particle's confidence (Eq. 16).
+
+References
+----------
+.. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
+   from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
+   University, 2019.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from plenoptrack.calibration import LightFieldModel
+from plenoptrack.locate.pool import NO_IMAGE, Owner, ParticlePool, Triangulated
+
+__all__ = ["AddRule", "Additions", "FrameGeometry", "attach_free", "confidence",
+           "find_missing_images", "triangulate"]
+
+#: Most passes of adding missing images and re-triangulating in :func:`attach_free`.
+MAX_ADD_PASSES = 5
+
+
+@dataclass(frozen=True)
+class FrameGeometry:
+    """What every step of locating one frame needs to know of the frame and the model.
+
+    Attributes
+    ----------
+    model : LightFieldModel
+        The volumetric calibration.
+    uv_views : ndarray (n_views, 2)
+        ``(u, v)`` of each view, main-lens plane mm.
+    step_mm : float
+        View pixel pitch in the microlens plane, mm.
+    z_lo_mm, z_hi_mm : float
+        Depth limits of the search, target frame, mm.
+    dz_mm : float
+        Depth resolution, mm (the floor of the confidence's ``|z|``).
+    """
+
+    model: LightFieldModel
+    uv_views: np.ndarray
+    step_mm: float
+    z_lo_mm: float
+    z_hi_mm: float
+    dz_mm: float
+
+    @property
+    def n_views(self) -> int:
+        return len(self.uv_views)
+
+    def confidence_of(self, tri: Triangulated, rows: np.ndarray) -> np.ndarray:
+        """:func:`confidence` of particle ``rows`` (depth normalised by the search range)."""
+        depth = max(self.z_hi_mm - self.z_lo_mm, 1e-9)
+        return confidence(tri.n_used[rows], self.n_views, tri.d_mm[rows], tri.xyz[rows, 2],
+                          depth, self.dz_mm)
+
+
+def confidence(n_views: np.ndarray, n_possible: int, d_mm: np.ndarray, z_mm: np.ndarray,
+               depth_mm: float, floor_mm: float) -> np.ndarray:
+    """Hall (2019) Eq. 16: ``C = (n_v / n_p) / (d / z_n)``.
+
+    ``d``: mean distance between measured and calculated ``(s, t)`` over the particle's
+    views, mm; ``z_n = |z| / depth``: the depth from the nominal focal plane (Z = 0)
+    normalised by the volume depth. ``|z|`` is floored at ``floor_mm`` (the depth
+    resolution): the form of Hall (2019) is zero for every particle on the focal plane.
+
+    References
+    ----------
+    .. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
+       from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
+       University, 2019.
+    """
+    zn = np.maximum(np.abs(z_mm), floor_mm) / depth_mm
+    with np.errstate(divide="ignore", invalid="ignore"):
+        c = (np.asarray(n_views, float) / n_possible) * zn / np.maximum(d_mm, 1e-12)
+    return c
+
+
+def triangulate(pool: ParticlePool, frame: FrameGeometry, rows: np.ndarray, *,
+                min_views: int) -> None:
+    """(Re-)triangulate particles ``rows`` of ``pool`` (Hall (2019) Table 14).
+
+    Particles with fewer than two images are left as they are. A particle triangulated
+    before starts from its last position, a new one from the model's depth search. The
+    images the rejection of discrepant views drops are freed. Updates ``pool.tri`` (grown
+    to every particle row), ``pool.members`` and ``pool.owner``.
+    """
+    members, owner = pool.members, pool.owner
+    p_all, n_v = members.shape
+    tri = pool.tri = Triangulated.sized(pool.tri, p_all)
+    rows = np.asarray(rows, dtype=np.int64)
+    rows = rows[(members[rows] >= 0).sum(axis=1) >= 2]
+    if not len(rows):
+        return
+    m = members[rows]
+    mask = m >= 0
+    st = np.where(mask[..., None], pool.st[np.maximum(m, 0)], np.nan)
+    uv = np.broadcast_to(frame.uv_views, (len(rows), n_v, 2)).copy()
+    x0 = tri.xyz[rows].copy()
+    cold = ~np.isfinite(x0).all(axis=1)
+    if cold.any():
+        x0[cold] = frame.model.initial_guess(uv[cold], st[cold], mask[cold])
+    b = frame.model.triangulate_many(uv, st, mask, x0=x0, min_views=min(min_views, 3))
+    dropped = mask & ~b.used
+    owner[m[dropped]] = Owner.FREE
+    members[rows] = np.where(b.used, m, NO_IMAGE)
+    tri.xyz[rows], tri.cov[rows], tri.rms[rows] = b.xyz, b.cov, b.rms
+    norm = np.hypot(b.residuals[..., 0], b.residuals[..., 1])
+    tri.d_mm[rows] = np.nanmean(np.where(b.used, norm, np.nan), axis=1)
+    tri.n_used[rows] = b.used.sum(axis=1)
+
+
+@dataclass(frozen=True)
+class AddRule:
+    """When a free image is added to a particle that lacks its view (Table 15).
+
+    Attributes
+    ----------
+    radius_mm : float
+        Allowable distance of the image from the particle's predicted ``(s, t)``,
+        microlens plane mm (``LocateParams.add_radius_px`` view pixels).
+    rms_factor : float
+        The allowable distance is at least this many times the particle's reprojection
+        RMS (``LocateParams.add_rms_factor``).
+    """
+
+    radius_mm: float
+    rms_factor: float
+
+
+@dataclass(frozen=True)
+class Additions:
+    """Images to add to particles: image ``image[k]`` to particle ``particle[k]`` in view
+    ``view[k]`` (at most one per particle and view; each image once)."""
+
+    particle: np.ndarray
+    view: np.ndarray
+    image: np.ndarray
+
+    @classmethod
+    def none(cls) -> Additions:
+        e = np.zeros(0, np.int64)
+        return cls(e, e, e)
+
+    def __len__(self) -> int:
+        return len(self.image)
+
+    @property
+    def rows(self) -> np.ndarray:
+        """The particles that gain images, ascending."""
+        return np.unique(self.particle)
+
+    def apply(self, pool: ParticlePool) -> None:
+        """Add the images to their particles (``pool.members``, ``pool.owner``) and count
+        them in ``pool.tri.added``."""
+        pool.members[self.particle, self.view] = self.image
+        pool.owner[self.image] = self.particle
+        np.add.at(pool.tri.added, self.particle, 1)
+
+
+def find_missing_images(pool: ParticlePool, frame: FrameGeometry, rule: AddRule
+                        ) -> Additions:
+    """Table 15: the free images near the predicted ``(s, t)`` of the views particles lack.
+
+    Particles are served from the most confident down (Eq. 16); an image goes to a
+    particle only when it lies within the particle's allowable distance (:class:`AddRule`)
+    and no other particle is nearer to it in that view -- by its prediction there, or by
+    the image it holds there: otherwise it is the other's image, or the merged image of
+    both, and measures neither (a particle's reach grows with its RMS, and merged images
+    taken so would pull it further off). ``pool`` is not changed.
+    """
+    members, tri = pool.members, pool.tri
+    free = pool.free
+    if not len(free) or not len(members):
+        return Additions.none()
+    live = np.flatnonzero(np.isfinite(tri.xyz[:, 0]) & ((members >= 0).sum(axis=1) > 0))
+    if not len(live):
+        return Additions.none()
+    conf = frame.confidence_of(tri, live)
+    order = live[np.argsort(-np.nan_to_num(conf, nan=-1.0))]
+    missing = members[order] < 0  # (L, n_v)
+    li, vi = np.nonzero(missing)
+    if not len(li):
+        return Additions.none()
+    pred = frame.model.project(tri.xyz[order[li]], frame.uv_views[vi])
+    lim = np.maximum(rule.radius_mm,
+                     rule.rms_factor * np.nan_to_num(tri.rms[order[li]], nan=0.0))
+    taken = np.zeros(len(pool.owner), dtype=bool)
+    out: list[tuple[int, int, int]] = []
+    for v in np.unique(vi):  # per view, all predictions at once
+        fv = free[pool.view_of[free] == v]
+        if not len(fv):
+            continue
+        sel = np.flatnonzero(vi == v)
+        d, k = cKDTree(pool.st[fv]).query(pred[sel], k=1)
+        hit = d <= lim[sel]
+        if not hit.any():
+            continue
+        held = np.flatnonzero(members[:, v] >= 0)
+        pos = np.concatenate([pred[sel], pool.st[members[held, v]]])
+        who = np.concatenate([order[li[sel]], held])
+        near_d, near_k = cKDTree(pos).query(pool.st[fv[k[hit]]], k=1)
+        for n, kk, dn, nd, nk in zip(sel[hit], k[hit], d[hit], near_d, near_k, strict=True):
+            p = int(order[li[n]])
+            if who[nk] != p and nd < dn:
+                continue
+            img = int(fv[kk])
+            if taken[img]:  # by a more confident particle
+                continue
+            taken[img] = True
+            out.append((p, int(v), img))
+    if not out:
+        return Additions.none()
+    a = np.array(out, dtype=np.int64)
+    return Additions(a[:, 0], a[:, 1], a[:, 2])
+
+
+def attach_free(pool: ParticlePool, frame: FrameGeometry, rule: AddRule, *,
+                min_views: int) -> int:
+    """Table 15 on the particles located so far: free images near their predicted
+    positions in views they lack are added and the particles re-triangulated, repeated
+    while images are added (at most :data:`MAX_ADD_PASSES` times). Updates ``pool``;
+    returns the number of images added."""
+    n_added = 0
+    for _ in range(MAX_ADD_PASSES):
+        add = find_missing_images(pool, frame, rule)
+        if not len(add):
+            break
+        add.apply(pool)
+        n_added += len(add)
+        triangulate(pool, frame, add.rows, min_views=min_views)
+    return n_added
