@@ -127,7 +127,7 @@ def test_precompile_reports_bad_entries_and_goes_on(monkeypatch):
 
     from plenoptrack import _precompile
 
-    stale = "plenoptrack.locate._segment_kernels:offset_labels"  # wrong signature
+    stale = "plenoptrack.locate._segment_kernels:relabel_pieces"  # wrong signature
     gone = "plenoptrack.locate._segment_kernels:no_such_kernel"
     monkeypatch.setitem(_precompile.KERNELS, stale, [(types.int64,)])
     monkeypatch.setitem(_precompile.KERNELS, gone, [(types.int64,)])

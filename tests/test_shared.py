@@ -49,3 +49,53 @@ def test_otsu_of_values_equals_scikit_image():
             v = np.round(v)
         assert otsu(v) == float(threshold_otsu(v))
     assert otsu(np.full(10, 2.5)) == 2.5
+
+
+def _nan_field(rng, shape, frac=0.1):
+    img = rng.normal(0.0, 1.0, shape) + np.linspace(0.0, 3.0, shape[-1])
+    img[rng.random(shape) < frac] = np.nan
+    return img
+
+
+def test_flatten_is_the_normalised_convolution_of_scipy():
+    """The one box mean (dot detection and segmentation): scipy's uniform_filter of the
+    filled image over that of the valid mask, with zero padding."""
+    from scipy import ndimage
+
+    from plenoptrack._shared.background import flatten
+
+    rng = np.random.default_rng(5)
+    for shape, win in [((40, 57), 15), ((3, 31, 20), 7), ((25, 25), 1), ((12, 9), 31)]:
+        img = _nan_field(rng, shape)
+        got = flatten(img, win)
+        assert got.dtype == np.float64 and got.shape == img.shape
+        for v in range(1 if img.ndim == 2 else img.shape[0]):
+            one = img if img.ndim == 2 else img[v]
+            valid = np.isfinite(one)
+            num = ndimage.uniform_filter(np.where(valid, one, 0.0), win, mode="constant")
+            den = ndimage.uniform_filter(valid.astype(float), win, mode="constant")
+            want = np.where(valid, one - num / np.where(den > 0, den, 1.0), np.nan)
+            np.testing.assert_allclose(got if img.ndim == 2 else got[v], want, rtol=0,
+                                       atol=1e-12)
+    f32 = flatten(_nan_field(rng, (2, 10, 10)).astype(np.float32), 5)
+    assert f32.dtype == np.float32
+
+
+def test_label_numbers_regions_as_scikit_image():
+    """8-connected labels in the raster order of each region's first pixel, per view."""
+    from skimage.measure import label as sk_label
+
+    from plenoptrack._shared.regions import label
+
+    rng = np.random.default_rng(6)
+    for dtype in (np.float64, np.float32):
+        sig = _nan_field(rng, (4, 37, 53)).astype(dtype)
+        thr = np.array([0.5, 1.0, 1.5, np.inf])
+        lab, n = label(sig, thr)
+        total = 0
+        for v in range(4):
+            want = sk_label(sig[v] > thr[v].astype(dtype), connectivity=2)
+            got = np.where(lab[v] > 0, lab[v] - total, 0)
+            np.testing.assert_array_equal(got, want)
+            total += int(want.max())
+        assert n == total and lab[3].max() == 0

@@ -54,7 +54,7 @@ CALLEES: frozenset[str] = frozenset({
     "plenoptrack.locate._deblend_kernels:clamp1",
     "plenoptrack.locate._deblend_kernels:normal",
     "plenoptrack.locate._deblend_kernels:pixel",
-    "plenoptrack.locate._segment_kernels:flatten_view",
+    "plenoptrack._shared._background_kernels:flatten_view",
     "plenoptrack.locate._segment_kernels:nearest_in_row",
     "plenoptrack.locate._shape_kernels:dilate_l1",
     "plenoptrack.locate._shape_kernels:otsu",
@@ -93,19 +93,21 @@ def _table() -> dict[str, list[tuple[Any, ...]]]:
         "plenoptrack.lightfield.views:_apply_weights": [
             (A(f4, 2), A(i8, 2), A(f8, 2), A(f4, 2)),
         ],
-        "plenoptrack.locate._segment_kernels:flatten_kernel": [(A(f4, 3), i8, A(f4, 3))],
+        "plenoptrack._shared._background_kernels:flatten_kernel": [(A(f4, 3), i8, A(f4, 3)),
+                                                                   (A(f8, 3), i8, A(f8, 3))],
         "plenoptrack.locate._segment_kernels:histograms": [
             (A(f4, 3), i8, A(f8, 1), A(f8, 1), A(i8, 2)),
         ],
-        "plenoptrack.locate._segment_kernels:label_kernel": [
+        "plenoptrack._shared._regions_kernels:label_kernel": [
             (A(f4, 3), A(f4, 1), A(i4, 3), A(i8, 1)),
+            (A(f8, 3), A(f8, 1), A(i4, 3), A(i8, 1)),
         ],
         "plenoptrack.locate._segment_kernels:level_kernel": [(A(f4, 3), i8, A(f8, 1), A(f8, 1))],
         "plenoptrack.locate._segment_kernels:moments_kernel": [
             (A(i4, 3), A(f4, 3), i8, A(i8, 1), A(i8, 1), A(f8, 1), A(f8, 1), A(f8, 1),
              A(f8, 1), A(f8, 1), A(i8, 2), A(f8, 1)),
         ],
-        "plenoptrack.locate._segment_kernels:offset_labels": [(A(i4, 3), A(i4, 1))],
+        "plenoptrack._shared._regions_kernels:offset_labels": [(A(i4, 3), A(i4, 1))],
         "plenoptrack.locate._segment_kernels:region_pass": [
             (A(i4, 3), A(f4, 3), A(i8, 1), A(i8, 1), A(i8, 2), i8, i8, A(f8, 1), A(b1, 1),
              A(f8, 1), A(f8, 1), A(f8, 1), A(f8, 1), A(f8, 1)),

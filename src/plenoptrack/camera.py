@@ -188,7 +188,7 @@ class Camera:
 
     @classmethod
     def from_toml(cls, path: str | PathLike) -> Camera:
-        """Read and validate a camera TOML file (see DESIGN.md for the format)."""
+        """Read and validate a camera TOML file (the format: ``docs/conventions.md``, "Camera")."""
         path = Path(path)
         if not path.exists():
             raise PlenoptrackError("no such file", path)

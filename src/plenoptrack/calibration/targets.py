@@ -39,6 +39,8 @@ import numpy as np
 import pandas as pd
 from scipy.spatial import cKDTree
 
+from plenoptrack._shared.background import flatten
+from plenoptrack._shared.regions import label
 from plenoptrack._shared.threshold import otsu
 from plenoptrack.calibration._targets_kernels import weighted_centroids
 from plenoptrack.errors import PlenoptrackError
@@ -273,7 +275,6 @@ def find_dots(
         For a non-2-D image, an unknown method or an image without valid pixels.
     """
     from scipy import ndimage
-    from skimage.measure import label
 
     img = np.asarray(view_image, dtype=np.float64)
     if img.ndim != 2:
@@ -301,11 +302,9 @@ def find_dots(
         empty.attrs.update(dark=dark, threshold=np.nan, method=method)
         return empty
     thr = otsu(sv)
-    binary = np.zeros_like(valid)
-    binary[valid] = sv > thr
     card_level = float(np.median(sv[sv <= thr])) if np.any(sv <= thr) else 0.0
-    lab = label(binary, connectivity=2)
-    n_lab = int(lab.max())
+    lab3, n_lab = label(sig[None], [thr])  # NaN (invalid) pixels are background
+    lab = lab3[0]
     if n_lab == 0:
         empty.attrs.update(dark=dark, threshold=thr, method=method)
         return empty
@@ -454,7 +453,8 @@ def associate_grid(
 
 
 def flatten_background(image: np.ndarray, size_px: int) -> np.ndarray:
-    """Subtract a large moving average (NaN-aware) from an image.
+    """Subtract a large moving average (NaN-aware) from an image, in float64: the box mean
+    of particle segmentation (:func:`plenoptrack._shared.background.flatten`).
 
     Parameters
     ----------
@@ -469,18 +469,7 @@ def flatten_background(image: np.ndarray, size_px: int) -> np.ndarray:
         ``image - mean`` where the mean is taken over the valid pixels of the window
         (normalised convolution); NaN where the input is NaN.
     """
-    from scipy import ndimage
-
-    img = np.asarray(image, dtype=np.float64)
-    valid = np.isfinite(img)
-    filled = np.where(valid, img, 0.0)
-    num = ndimage.uniform_filter(filled, size=size_px, mode="constant")
-    den = ndimage.uniform_filter(valid.astype(np.float64), size=size_px, mode="constant")
-    with np.errstate(invalid="ignore", divide="ignore"):
-        bg = num / den
-    out = img - bg
-    out[~valid | (den <= 1e-9)] = np.nan
-    return out
+    return flatten(np.asarray(image, dtype=np.float64), size_px)
 
 
 # ----------------------------------------------------------------------------- helpers

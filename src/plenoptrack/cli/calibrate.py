@@ -1,9 +1,9 @@
 """``plenoptrack calibrate fit|check``: volumetric calibration from dot-card targets.
 
-Target frame (DESIGN.md): X grows with image columns, Y with image rows, Z away from the
-camera (the manifest's z_mm); origin = the dot imaged nearest the sensor centre in the
-centre view of the plane in the middle of the depth range (``--origin-px`` to choose
-another), indices kept consistent across planes.
+Target frame (``docs/calibration-and-location.md``): X grows with image columns, Y with
+image rows, Z away from the camera (the manifest's z_mm); origin = the dot imaged nearest
+the sensor centre in the centre view of the plane in the middle of the depth range
+(``--origin-px`` to choose another), indices kept consistent across planes.
 """
 
 from __future__ import annotations

@@ -50,12 +50,12 @@ def load_inputs(mla: Path, *, camera: Path | None = None, calibration: Path | No
                 need_optics: bool = True) -> Inputs:
     """Load the MLA file, the calibration and the camera, and decide the optics.
 
-    Optics are given once (``../shared/DESIGN.md``): the camera is ``--camera`` when
-    given, else the one the calibration was fitted with, else the MLA file's. Two files
-    that disagree on a value are refused (without ``--camera``); a ``--camera`` that
-    differs from the calibration's is used, with a warning, since the calibration's ray
-    coordinates were computed with the other. ``need_optics``: the verb needs
-    millimetre coordinates, so a missing or incomplete camera is an error.
+    Optics are given once (``docs/calibration-and-location.md``): the camera is ``--camera``
+    when given, else the one the calibration was fitted with, else the MLA file's. Two files
+    that disagree on a value are refused (without ``--camera``); a ``--camera`` that differs
+    from the calibration's is used, with a warning, since the calibration's ray coordinates
+    were computed with the other. ``need_optics``: the verb needs millimetre coordinates, so
+    a missing or incomplete camera is an error.
     """
     import warnings
 

@@ -5,11 +5,12 @@ Coordinates (``docs/conventions.md``): ``(u, v)`` on the main-lens aperture plan
 at sensor-pixel offset ``(u_px, v_px)`` = ``(du, dv)`` from the micro-image centres has
 ``(u, v) = -(du, dv) * p_p * l_i / f_mu``.
 
-Optics are given once (``../shared/DESIGN.md``): ``--camera``, else the calibration file's
-(``-c``), else the MLA file's (:func:`plenoptrack.cli.common.load_inputs`). Views,
-refocusing by ``--alpha`` or ``--shift-px`` and focal stacks over alpha or shift need none:
-their files then carry pixel geometry only (``docs/conventions.md``, "Refocusing in pixel
-units"); ``--z-mm`` and ``--z-min/--z-max`` need the optics.
+Optics are given once (``docs/calibration-and-location.md``): ``--camera``, else the
+calibration file's (``-c``), else the MLA file's
+(:func:`plenoptrack.cli.common.load_inputs`). Views, refocusing by ``--alpha`` or
+``--shift-px`` and focal stacks over alpha or shift need none: their files then carry pixel
+geometry only (``docs/conventions.md``, "Refocusing in pixel units"); ``--z-mm`` and
+``--z-min/--z-max`` need the optics.
 
 Start-up: only light modules are imported here (the CLI's ``--help`` loads every verb);
 numpy, pandas, tifffile and :mod:`plenoptrack.lightfield` (numba) are imported inside the

@@ -1,14 +1,14 @@
 """Compiled kernels of particle segmentation (:mod:`plenoptrack.locate.segment`).
 
 The per-pixel work of :func:`plenoptrack.locate.segment.segment_views` over the whole view
-stack, parallel over views (or regions): the NaN-aware box mean by summed-area tables
-(:func:`flatten_kernel`), the per-view histograms (:func:`histograms`) and robust
-background level (:func:`level_kernel`), the 8-connected labelling (:func:`label_kernel`,
-:func:`offset_labels`), the region moments and bounding boxes (:func:`moments_kernel`),
-the partial-image test and the weighted sums of the grown regions (:func:`region_pass`),
-and the splitting of merged regions along the necks of their distance transform
-(:func:`split_kernel`, :func:`relabel_pieces`). Each is checked against its SciPy /
-scikit-image / NumPy counterpart in ``tests/test_segment.py``.
+stack, parallel over views (or regions): the per-view histograms (:func:`histograms`) and
+robust background level (:func:`level_kernel`), the region moments and bounding boxes
+(:func:`moments_kernel`), the partial-image test and the weighted sums of the grown
+regions (:func:`region_pass`), and the splitting of merged regions along the necks of
+their distance transform (:func:`split_kernel`, :func:`relabel_pieces`). The box mean
+and the labelling it shares with dot detection are in :mod:`plenoptrack._shared`. Each
+is checked against its SciPy / scikit-image / NumPy counterpart in
+``tests/test_segment.py``.
 """
 
 from __future__ import annotations
@@ -20,64 +20,11 @@ from numba import njit, prange
 
 from plenoptrack._shared._regions_kernels import find_root
 
-__all__ = ["flatten_kernel", "flatten_view", "histograms", "label_kernel", "level_kernel",
-           "moments_kernel", "nearest_in_row", "offset_labels", "region_pass",
+__all__ = ["histograms", "level_kernel", "moments_kernel", "nearest_in_row", "region_pass",
            "relabel_pieces", "split_kernel"]
 
 
 # ----------------------------------------------------------------------------- flatten, levels
-
-
-@njit(parallel=True, cache=True)
-def flatten_kernel(img, window, out):  # pragma: no cover - numba
-    """out = img - (NaN-aware box mean of side ``window``); NaN where img is NaN.
-
-    The window of pixel i spans ``[i - window // 2, i - window // 2 + window - 1]`` (the
-    placement of ``scipy.ndimage.uniform_filter``), clipped to the view."""
-    n_v, n_r, n_c = img.shape
-    h0 = window // 2
-    # the tables are allocated once per group of views (views m, m + n_grp, ...), not
-    # per view: fresh pages for two 5 MB tables per view cost as much as filling them
-    n_grp = min(n_v, 8)
-    for grp in prange(n_grp):
-        s = np.empty((n_r + 1, n_c + 1))
-        k = np.empty((n_r + 1, n_c + 1), dtype=np.int32)  # counts: exact in either type
-        s[0, :] = 0.0
-        k[0, :] = 0
-        s[:, 0] = 0.0
-        k[:, 0] = 0
-        for m in range(grp, n_v, n_grp):
-            flatten_view(img, m, window, h0, s, k, out)
-
-
-@njit(cache=True)
-def flatten_view(img, m, window, h0, s, k, out):  # pragma: no cover - numba
-    """View ``m`` of :func:`flatten_kernel` with the summed-area tables ``s`` (values)
-    and ``k`` (valid counts), whose first row and column are zero."""
-    n_v, n_r, n_c = img.shape
-    for r in range(n_r):
-        rs = 0.0
-        rk = 0
-        for c in range(n_c):
-            x = img[m, r, c]
-            if x == x:
-                rs += x
-                rk += 1
-            s[r + 1, c + 1] = s[r, c + 1] + rs
-            k[r + 1, c + 1] = k[r, c + 1] + rk
-    for r in range(n_r):
-        r0 = max(r - h0, 0)
-        r1 = min(r - h0 + window, n_r)
-        for c in range(n_c):
-            x = img[m, r, c]
-            if x != x:
-                out[m, r, c] = np.nan
-                continue
-            c0 = max(c - h0, 0)
-            c1 = min(c - h0 + window, n_c)
-            cnt = k[r1, c1] - k[r0, c1] - k[r1, c0] + k[r0, c0]
-            tot = s[r1, c1] - s[r0, c1] - s[r1, c0] + s[r0, c0]
-            out[m, r, c] = x - tot / np.float64(cnt)
 
 
 @njit(parallel=True, cache=True)
@@ -142,77 +89,6 @@ def level_kernel(sig, stride, med, mad):  # pragma: no cover - numba
 
 
 # ----------------------------------------------------------------------------- labels
-
-
-@njit(parallel=True, cache=True)
-def label_kernel(sig, thr, lab, counts):  # pragma: no cover - numba
-    """8-connected components of ``sig > thr[m]`` in each view (NaN is background).
-
-    Union-find over a raster scan; labels are numbered per view in the raster order of
-    each component's first pixel (as ``scipy.ndimage.label``), ``counts[m]`` of them."""
-    n_v, n_r, n_c = sig.shape
-    for m in prange(n_v):
-        t = thr[m]
-        parent = np.empty(n_r * ((n_c + 1) // 2) + 2, dtype=np.int32)
-        nxt = 1
-        parent[0] = 0
-        for r in range(n_r):
-            for c in range(n_c):
-                if not sig[m, r, c] > t:
-                    lab[m, r, c] = 0
-                    continue
-                best = 0
-                for dr, dc in ((0, -1), (-1, -1), (-1, 0), (-1, 1)):
-                    rr = r + dr
-                    cc = c + dc
-                    if rr < 0 or cc < 0 or cc >= n_c:
-                        continue
-                    q = lab[m, rr, cc]
-                    if q == 0:
-                        continue
-                    q = find_root(parent, q)
-                    if best == 0:
-                        best = q
-                    elif q != best:
-                        if q < best:
-                            parent[best] = q
-                            best = q
-                        else:
-                            parent[q] = best
-                if best == 0:
-                    parent[nxt] = nxt
-                    best = nxt
-                    nxt += 1
-                lab[m, r, c] = best
-        final = np.zeros(nxt, dtype=np.int32)
-        k = 0
-        for i in range(1, nxt):
-            root = find_root(parent, i)
-            if root == i:
-                k += 1
-                final[i] = k
-            else:
-                final[i] = final[root]
-        for r in range(n_r):
-            for c in range(n_c):
-                q = lab[m, r, c]
-                if q != 0:
-                    lab[m, r, c] = final[q]
-        counts[m] = k
-
-
-@njit(cache=True)
-def offset_labels(lab, offsets):  # pragma: no cover - numba
-    """``lab[m] += offsets[m]`` where ``lab[m] != 0``, in place. Serial: one cheap pass
-    over the labels, which threads would not shorten by what they add to the compile
-    time."""
-    n_v, n_r, n_c = lab.shape
-    for m in range(n_v):
-        o = offsets[m]
-        for r in range(n_r):
-            for c in range(n_c):
-                if lab[m, r, c] != 0:
-                    lab[m, r, c] += o
 
 
 # ----------------------------------------------------------------------------- regions

@@ -63,8 +63,9 @@ import numpy as np
 import pandas as pd
 
 from plenoptrack._shared import otsu_from_histogram
+from plenoptrack._shared.background import flatten
 from plenoptrack._shared.regions import eccentricity as moments_eccentricity
-from plenoptrack._shared.regions import major_axis_angle, principal_moments
+from plenoptrack._shared.regions import label, major_axis_angle, principal_moments
 from plenoptrack.errors import PlenoptrackError
 from plenoptrack.locate import _segment_kernels as kernels
 
@@ -395,7 +396,8 @@ def find_particle_images(views, **kwargs) -> pd.DataFrame:
 
 
 def label_views(sig: np.ndarray, thresholds: np.ndarray) -> tuple[np.ndarray, int]:
-    """Label the 8-connected regions of ``sig > thresholds[view]`` in each view.
+    """Label the 8-connected regions of ``sig > thresholds[view]`` in each view, compared
+    in float32 (:func:`plenoptrack._shared.regions.label`).
 
     Parameters
     ----------
@@ -412,19 +414,12 @@ def label_views(sig: np.ndarray, thresholds: np.ndarray) -> tuple[np.ndarray, in
         ``scipy.ndimage.label`` with a per-view 8-connected structure).
     n : int
     """
-    s = np.ascontiguousarray(sig, dtype=np.float32)
-    lab = np.empty(s.shape, dtype=np.int32)
-    counts = np.zeros(s.shape[0], dtype=np.int64)
-    kernels.label_kernel(s, np.asarray(thresholds, dtype=np.float32), lab, counts)
-    offsets = np.concatenate([[0], np.cumsum(counts)[:-1]]).astype(np.int32)
-    if counts.sum() > np.iinfo(np.int32).max:
-        raise PlenoptrackError("too many regions to label")
-    kernels.offset_labels(lab, offsets)
-    return lab, int(counts.sum())
+    return label(np.asarray(sig, dtype=np.float32), np.asarray(thresholds, dtype=np.float32))
 
 
 def flatten_views(images: np.ndarray, window_px: int) -> np.ndarray:
-    """Subtract a NaN-aware moving average from each view.
+    """Subtract a NaN-aware moving average from each view, in float32
+    (:func:`plenoptrack._shared.background.flatten`).
 
     Parameters
     ----------
@@ -440,12 +435,8 @@ def flatten_views(images: np.ndarray, window_px: int) -> np.ndarray:
         pixel (clipped to the view; the same as a normalised convolution with zero
         padding); NaN where the input is NaN.
     """
-    img = np.ascontiguousarray(images, dtype=np.float32)
-    if img.ndim == 2:
-        img = img[None]
-    out = np.empty_like(img)
-    kernels.flatten_kernel(img, int(window_px), out)
-    return out
+    img = np.asarray(images, dtype=np.float32)
+    return flatten(img[None] if img.ndim == 2 else img, window_px)
 
 
 def region_moments(lab: np.ndarray, n: int | None = None,
