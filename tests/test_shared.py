@@ -99,3 +99,17 @@ def test_label_numbers_regions_as_scikit_image():
             np.testing.assert_array_equal(got, want)
             total += int(want.max())
         assert n == total and lab[3].max() == 0
+
+
+def test_compiled_otsu_of_values_equals_scikit_image():
+    """The threshold of the in-plane shape kernel (compiled histogram and split)."""
+    from plenoptrack._shared._threshold_kernels import otsu_values
+
+    rng = np.random.default_rng(4)
+    for i in range(400):
+        n = int(rng.integers(9, 3000))
+        v = np.concatenate([rng.normal(0.0, 1.0, n),
+                            rng.normal(rng.uniform(1, 8), rng.uniform(0.1, 2), n // 4 + 1)])
+        if i % 6 == 0:
+            v = np.round(v * 4) / 4  # values on bin edges
+        assert float(otsu_values(v)) == float(threshold_otsu(v))

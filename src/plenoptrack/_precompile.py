@@ -57,7 +57,8 @@ CALLEES: frozenset[str] = frozenset({
     "plenoptrack._shared._background_kernels:flatten_view",
     "plenoptrack.locate._segment_kernels:nearest_in_row",
     "plenoptrack.locate._shape_kernels:dilate_l1",
-    "plenoptrack.locate._shape_kernels:otsu",
+    "plenoptrack._shared._threshold_kernels:histogram_256",
+    "plenoptrack._shared._threshold_kernels:otsu_values",
     "plenoptrack.locate._shape_kernels:skimage_orientation",
     "plenoptrack.simulate.render:_mix",
     "plenoptrack.simulate.render:_nearest",
@@ -93,6 +94,8 @@ def _table() -> dict[str, list[tuple[Any, ...]]]:
         "plenoptrack.lightfield.views:_apply_weights": [
             (A(f4, 2), A(i8, 2), A(f8, 2), A(f4, 2)),
         ],
+        "plenoptrack._shared._threshold_kernels:otsu_counts": [(A(i8, 1), A(f8, 1)),
+                                                                (A(i8, 1), A(f4, 1))],
         "plenoptrack._shared._background_kernels:flatten_kernel": [(A(f4, 3), i8, A(f4, 3)),
                                                                    (A(f8, 3), i8, A(f8, 3))],
         "plenoptrack.locate._segment_kernels:histograms": [

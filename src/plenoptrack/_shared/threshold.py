@@ -1,11 +1,12 @@
-"""Otsu's threshold from a histogram, without importing scikit-image.
+"""Otsu's threshold, one implementation for every stage, without importing scikit-image.
 
-Particle segmentation thresholds every view of every frame from a 256-bin histogram;
-importing ``skimage.filters`` for that costs 0.04 s of every command-line start.
-:func:`otsu_from_histogram` computes what ``skimage.filters.threshold_otsu(hist=...)``
-computes, with the same arithmetic (float32 counts, cumulative class weights and means,
-the between-class variance of each split), so the thresholds are bit-identical;
-``tests/test_shared.py`` checks it against scikit-image.
+Particle segmentation thresholds every view of every frame from a 256-bin histogram
+(:func:`otsu_from_histogram`), dot detection the values of a view (:func:`otsu`), the
+in-plane shape of particles every refocused patch (inside a compiled kernel). All three
+are :func:`plenoptrack._shared._threshold_kernels.otsu_counts`, which computes what
+``skimage.filters.threshold_otsu`` computes with the same arithmetic (float32 counts,
+cumulative class weights and means, the between-class variance of each split), so the
+thresholds are bit-identical; ``tests/test_shared.py`` checks it against scikit-image.
 
 References
 ----------
@@ -17,6 +18,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from plenoptrack._shared import _threshold_kernels as kernels
+
 
 def otsu_from_histogram(counts: np.ndarray, centres: np.ndarray) -> float:
     """Otsu's threshold of a histogram: the bin centre that maximises the between-class
@@ -27,7 +30,8 @@ def otsu_from_histogram(counts: np.ndarray, centres: np.ndarray) -> float:
     counts : ndarray, shape (n_bins,)
         Counts per bin (empty bins at either end are ignored).
     centres : ndarray, shape (n_bins,)
-        Bin centres, in the units of the thresholded values.
+        Bin centres, in the units of the thresholded values (float32 centres are
+        computed in float32, as scikit-image does).
 
     Returns
     -------
@@ -40,20 +44,9 @@ def otsu_from_histogram(counts: np.ndarray, centres: np.ndarray) -> float:
     >>> otsu_from_histogram(np.array([5, 9, 1, 0, 1, 8, 4]), np.arange(7.0))
     2.0
     """
-    c = np.asarray(counts)
     x = np.asarray(centres)
-    if c[0] == 0 or c[-1] == 0:
-        lit = c > 0
-        lo = int(np.argmax(lit))
-        hi = lit.size - int(np.argmax(lit[::-1]))
-        c, x = c[lo:hi], x[lo:hi]
-    c = c.astype(np.float32, copy=False)
-    w_lo = np.cumsum(c)
-    w_hi = np.cumsum(c[::-1])[::-1]
-    m_lo = np.cumsum(c * x) / w_lo
-    m_hi = (np.cumsum((c * x)[::-1]) / w_hi[::-1])[::-1]
-    between = w_lo[:-1] * w_hi[1:] * (m_lo[:-1] - m_hi[1:]) ** 2
-    return float(x[int(np.argmax(between))])
+    x = x if x.dtype in (np.float32, np.float64) else x.astype(np.float64)
+    return float(kernels.otsu_counts(np.ascontiguousarray(counts), np.ascontiguousarray(x)))
 
 
 def otsu(values: np.ndarray, nbins: int = 256) -> float:

@@ -4,10 +4,10 @@
 The refocused object-space patches of all particles at once (:func:`patch_kernel`,
 parallel over particles, reading the views bilinearly through
 :func:`plenoptrack.lightfield.refocus.bilinear_acc`) and the measurement of one patch
-(:func:`measure_kernel`: Otsu threshold (:func:`otsu`), the 8-connected region at the
-centre, background level and noise, second moments, integrated contrast with the
-dilations of :func:`dilate_l1`), tested against the NumPy / SciPy / scikit-image steps of
-the reference in ``tests/test_speed_kernels.py``.
+(:func:`measure_kernel`: the shared Otsu threshold, bit-identical to scikit-image's, the
+8-connected region at the centre, background level and noise, second moments, integrated
+contrast with the dilations of :func:`dilate_l1`), tested against the NumPy / SciPy /
+scikit-image steps of the reference in ``tests/test_speed_kernels.py``.
 """
 
 from __future__ import annotations
@@ -16,9 +16,10 @@ import numpy as np
 from numba import njit, prange
 
 from plenoptrack._shared._regions_kernels import eccentricity, principal_moments
+from plenoptrack._shared._threshold_kernels import otsu_values
 from plenoptrack.lightfield.refocus import bilinear_acc
 
-__all__ = ["dilate_l1", "measure_kernel", "otsu", "patch_kernel", "skimage_orientation"]
+__all__ = ["dilate_l1", "measure_kernel", "patch_kernel", "skimage_orientation"]
 
 
 @njit(parallel=True, cache=True)
@@ -85,7 +86,7 @@ def measure_kernel(patch, foreign, h, dark, contrast, margin, min_sigma, min_con
     lo, hi = vals.min(), vals.max()
     if hi - lo <= 1e-6 * max(abs(hi), 1e-12):
         return 1
-    thr = otsu(vals)
+    thr = otsu_values(vals)
     binary = np.zeros((n, n), dtype=np.bool_)
     for r in range(n):
         for c in range(n):
@@ -173,38 +174,6 @@ def skimage_orientation(mu_rr, mu_cc, mu_rc):  # pragma: no cover - numba
     if mu_cc - mu_rr == 0:
         return np.pi / 4 if mu_rc > 0 else -np.pi / 4
     return 0.5 * np.arctan2(2.0 * mu_rc, mu_rr - mu_cc)
-
-
-@njit(cache=True)
-def otsu(vals):  # pragma: no cover - numba
-    """Otsu's threshold of ``vals`` on a 256-bin histogram over their range (as
-    :func:`skimage.filters.threshold_otsu`: the centre of the bin that maximises the
-    between-class variance)."""
-    nb = 256
-    lo = vals.min()
-    hi = vals.max()
-    counts = np.zeros(nb)
-    scale = nb / (hi - lo)
-    for v in vals:
-        i = int((v - lo) * scale)
-        counts[min(max(i, 0), nb - 1)] += 1.0
-    width = (hi - lo) / nb
-    centres = lo + (np.arange(nb) + 0.5) * width
-    w1 = np.cumsum(counts)
-    s1 = np.cumsum(counts * centres)
-    best = -1.0
-    idx = 0
-    tot_w = w1[-1]
-    tot_s = s1[-1]
-    for i in range(nb - 1):
-        w2 = tot_w - w1[i]
-        m1 = s1[i] / w1[i]
-        m2 = (tot_s - s1[i]) / w2
-        var = w1[i] * w2 * (m1 - m2) ** 2
-        if var > best:
-            best = var
-            idx = i
-    return centres[idx]
 
 
 @njit(cache=True)
