@@ -17,7 +17,8 @@ import typer
 from _cli import fails
 
 from plenoptrack.cli import app
-from plenoptrack.cli.locate import OPTION_OF, cli_error, flag_of
+from plenoptrack.cli.common import flag_of as common_flag_of
+from plenoptrack.cli.locate import OPTION_OF, cli_error
 from plenoptrack.errors import ParameterError, PlenoptrackError
 from plenoptrack.locate.params import HELP, LocateParams
 
@@ -59,7 +60,7 @@ def test_locate_options_have_the_library_names_defaults_and_help():
         default = tuple(p.default) if isinstance(p.default, list) else p.default
         assert _same(default, getattr(defaults, field_name)), (option, default)
         assert p.help == HELP[field_name], option
-        assert flag_of(field_name) in p.opts, (field_name, p.opts)
+        assert common_flag_of(field_name, OPTION_OF) in p.opts, (field_name, p.opts)
     assert set(HELP) == names and all(HELP.values())
 
 
@@ -95,8 +96,10 @@ def test_parameter_errors_are_printed_with_their_option():
     assert str(cli_error(ParameterError("ghost_fraction", "must lie in 0 .. 1, got 2"))) \
         == "ghost_fraction must lie in 0 .. 1, got 2"
     assert str(cli_error(PlenoptrackError("bad", "a.json"), "raw.tif")) == "a.json: bad"
-    assert flag_of("threshold_window_px") == "--threshold-window"
-    assert flag_of("split_merged") == "--split-merged"
+    assert common_flag_of("threshold_window_px", OPTION_OF) == "--threshold-window"
+    assert common_flag_of("split_merged", OPTION_OF) == "--split-merged"
+    assert common_flag_of("ghost_fraction", OPTION_OF) == "ghost_fraction"  # no option
+    assert common_flag_of("spacing_mm") == "--spacing-mm"  # a verb without a table
 
 
 @pytest.mark.parametrize(("args", "message"), [

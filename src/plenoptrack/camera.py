@@ -116,8 +116,7 @@ _SIGNED_FIELDS = {"rotation_deg", "offset_x_mm", "offset_y_mm", "distortion_k1",
 
 def _missing(name: str) -> PlenoptrackError:
     return PlenoptrackError(
-        f"the camera description lacks {name}; give it in the camera file (--camera) "
-        "or as an option"
+        f"the camera description lacks {name}; give it in the camera file or set it"
     )
 
 

@@ -49,7 +49,7 @@ from plenoptrack.calibration.models.fitting import fit_model, noise_table
 from plenoptrack.calibration.models.registry import model_class
 from plenoptrack.camera import Camera
 from plenoptrack.defaults import CALIBRATION_METHODS, DEFAULT_SAMPLES1D
-from plenoptrack.errors import PlenoptrackError
+from plenoptrack.errors import ParameterError, PlenoptrackError
 from plenoptrack.mla.grid import MicrolensGrid
 
 #: The method names (re-exported for the old path: the list is
@@ -97,22 +97,22 @@ def calibrate(
     """
     cls = model_class(method)
     if not (np.isfinite(spacing_mm) and spacing_mm > 0):
-        raise PlenoptrackError(f"--spacing-mm must be positive, got {spacing_mm}")
+        raise ParameterError("spacing_mm", f"must be positive, got {spacing_mm}")
     cam = camera if camera is not None else grid.camera
     if cam is None:
-        raise PlenoptrackError("no camera description: (u, v) and (s, t) in mm need the "
-                               "optics (give --camera or an MLA file that carries one)")
+        raise ParameterError("camera", "is needed: (u, v) and (s, t) in mm need the optics "
+                             "(give a camera, or a grid that carries one)")
     auto = isinstance(order, str)
     if auto and order != "auto":
-        raise PlenoptrackError(f"order must be 1-4 or 'auto', got {order!r}")
+        raise ParameterError("order", f"must be 1-4 or 'auto', got {order!r}")
     if auto:
         order = 3
     if cls.has_order:
         n_planes = len({(t.z_mm, t.path) for t in targets})
         if n_planes <= order + 1:
-            raise PlenoptrackError(
-                f"an order-{order} {method.upper()} needs more than {order + 1} target depths "
-                f"(got {n_planes} images); add planes or lower --order")
+            raise ParameterError(
+                "order", f"{order} of a {method.upper()} needs more than {order + 1} target "
+                f"depths (got {n_planes} images): add planes or lower it")
     obs = measure_targets(targets, grid, spacing_mm=spacing_mm, camera=cam,
                           samples1d=samples1d, white=white, dark=dark, origin_px=origin_px,
                           centroid=centroid, vdw=cls.needs_focal_stacks,

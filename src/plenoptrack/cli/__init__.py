@@ -119,7 +119,9 @@ def _run(argv: list[str] | None) -> int:
             print(f"error: {msg}{hint}", file=sys.stderr)
         return 2
     except PlenoptrackError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        from plenoptrack.cli.common import cli_error
+
+        print(f"error: {cli_error(exc)}", file=sys.stderr)  # parameters named as options
         return 2
     except MemoryError:
         print("error: out of memory", file=sys.stderr)

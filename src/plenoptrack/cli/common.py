@@ -8,7 +8,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from plenoptrack.errors import PlenoptrackError
+from plenoptrack.errors import ParameterError, PlenoptrackError
 
 if TYPE_CHECKING:  # the CLI imports these where they are used (start-up time)
     from plenoptrack.calibration.file import CalibrationFile
@@ -121,3 +121,28 @@ def progress(description: str, total: int | None = None):
                   transient=True) as prog:
         task = prog.add_task(description, total=total)
         yield lambda n=1: prog.advance(task, n)
+
+
+def flag_of(parameter: str, option_of: dict[str, str] | None = None) -> str:
+    """The command-line option of a library parameter, as a flag.
+
+    With ``option_of`` (parameter -> the verb's option name, e.g. ``"radii_mm"`` ->
+    ``"radii"``) a parameter it lacks has no option and keeps its name; without it the
+    option is named as the parameter (``"spacing_mm"`` -> ``"--spacing-mm"``).
+    """
+    if option_of is not None:
+        if parameter not in option_of:
+            return parameter
+        parameter = option_of[parameter]
+    return "--" + parameter.replace("_", "-")
+
+
+def cli_error(exc: PlenoptrackError, path=None,
+              option_of: dict[str, str] | None = None) -> PlenoptrackError:
+    """``exc`` as the command line says it: a :class:`ParameterError` names the option
+    (:func:`flag_of`) instead of the library parameter; ``path`` is named when ``exc``
+    names no file."""
+    reason = exc.reason
+    if isinstance(exc, ParameterError):
+        reason = f"{flag_of(exc.parameter, option_of)} {exc.detail}"
+    return PlenoptrackError(reason, exc.path or path)

@@ -18,7 +18,8 @@ from typing import Annotated
 import typer
 
 from plenoptrack.cli.common import check_output, load_inputs
-from plenoptrack.errors import ParameterError, PlenoptrackError
+from plenoptrack.cli.common import cli_error as common_cli_error
+from plenoptrack.errors import PlenoptrackError
 from plenoptrack.locate.params import HELP, LocateParams
 
 #: LocateParams field -> the option that sets it (the parameter of :func:`locate_cmd`;
@@ -36,20 +37,9 @@ OPTION_OF = {
 _D = LocateParams()  # the defaults
 
 
-def flag_of(parameter: str) -> str:
-    """The option of a ``LocateParams`` field (``"radii_mm"`` -> ``"--radii"``), or the
-    field's name where it has none."""
-    option = OPTION_OF.get(parameter)
-    return parameter if option is None else "--" + option.replace("_", "-")
-
-
 def cli_error(exc: PlenoptrackError, path=None) -> PlenoptrackError:
-    """``exc`` as the command line says it: a parameter named by its option, and the
-    file ``path`` when ``exc`` names none."""
-    reason = exc.reason
-    if isinstance(exc, ParameterError):
-        reason = f"{flag_of(exc.parameter)} {exc.detail}"
-    return PlenoptrackError(reason, exc.path or path)
+    """``exc`` with the options of ``locate`` (:func:`plenoptrack.cli.common.cli_error`)."""
+    return common_cli_error(exc, path, OPTION_OF)
 
 
 def locate_cmd(

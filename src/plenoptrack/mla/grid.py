@@ -172,7 +172,7 @@ class MicrolensGrid:
             raise PlenoptrackError(
                 "the microlens grid carries no camera description; millimetre light-field "
                 "coordinates need the pixel pitch, microlens focal length and main-lens "
-                "focal length and magnification (give --camera CAMERA.toml)"
+                "focal length and magnification (give a camera description)"
             )
         return self.camera
 
