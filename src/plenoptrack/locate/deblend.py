@@ -33,6 +33,7 @@ once the loop of Hall (2019) has converged
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
@@ -42,23 +43,34 @@ from plenoptrack._shared.regions import major_axis_angle, principal_moments
 from plenoptrack.locate import _deblend_kernels as kernels
 from plenoptrack.locate.segment import COLUMNS, Segmentation
 
-__all__ = ["deblend_candidates", "deblend_regions", "fit_discs", "region_units"]
+__all__ = ["RegionUnits", "deblend_candidates", "deblend_regions", "fit_discs",
+           "region_units"]
 
 _CHUNK_PIXELS = 1_000_000  # regions fitted together: count x largest box, pixels
 
 
-def region_units(seg: Segmentation) -> dict[str, np.ndarray]:
-    """Properties of the connected regions of a segmentation (before any splitting of
-    merged regions; a region cut into pieces is one unit).
+@dataclass(frozen=True)
+class RegionUnits:
+    """The connected regions of a segmentation before any splitting of merged regions (a
+    region cut into pieces is one unit). Index ``k`` of every array is label ``k + 1``;
+    only the entries of labels that are their own ``parent`` are meaningful."""
 
-    Returns
-    -------
-    dict of ndarray, index ``k`` is the unit of label ``k + 1`` (only the entries of
-    labels that are their own ``parent`` are meaningful)
-        ``parent`` (per label), ``n_pieces``, ``area_px``, ``row``, ``col`` (binary
-        centroid), ``mu_rr, mu_cc, mu_rc`` (central second moments / area), ``bbox``,
-        ``peak``, ``view``.
-    """
+    parent: np.ndarray  #: int64, the label of the unit each label belongs to
+    n_pieces: np.ndarray  #: pieces the unit was cut into (1: not cut)
+    area_px: np.ndarray  #: area, view px
+    row: np.ndarray  #: binary centroid row, view px
+    col: np.ndarray  #: binary centroid column, view px
+    mu_rr: np.ndarray  #: central second moment / area, px^2
+    mu_cc: np.ndarray  #: central second moment / area, px^2
+    mu_rc: np.ndarray  #: central second moment / area, px^2
+    bbox: np.ndarray  #: (r0, c0, r1, c1), view px (r1, c1 exclusive)
+    peak: np.ndarray  #: highest signal in the unit
+    view: np.ndarray  #: the view of the unit
+
+
+def region_units(seg: Segmentation) -> RegionUnits:
+    """Properties of the connected regions of a segmentation, one per unit
+    (:class:`RegionUnits`)."""
     reg = seg.regions
     n = len(reg)
     parent = np.asarray(reg.parent, dtype=np.int64)
@@ -77,15 +89,15 @@ def region_units(seg: Segmentation) -> dict[str, np.ndarray]:
         f.at(bbox[:, j], g, reg.bbox[:, j])
     peak = reg.peak.copy()
     np.maximum.at(peak, g, reg.peak)
-    return {"parent": parent, "n_pieces": np.bincount(g, minlength=n), "area_px": A,
-            "row": r, "col": c, "mu_rr": mu_rr, "mu_cc": mu_cc, "mu_rc": mu_rc,
-            "bbox": bbox, "peak": peak, "view": reg.view}
+    return RegionUnits(parent=parent, n_pieces=np.bincount(g, minlength=n), area_px=A,
+                       row=r, col=c, mu_rr=mu_rr, mu_cc=mu_cc, mu_rc=mu_rc, bbox=bbox,
+                       peak=peak, view=reg.view)
 
 
 def deblend_candidates(seg: Segmentation, *, min_area_px: int = 8,
                        max_area_px: float = np.inf, min_polar: float = 1.04,
                        polar_any: float = 1.07, min_eccentricity: float = 0.55,
-                       units: dict | None = None) -> np.ndarray:
+                       units: RegionUnits | None = None) -> np.ndarray:
     """Connected regions worth deblending (their ``parent`` labels).
 
     A candidate has at least ``min_area_px`` and at most ``max_area_px`` pixels and is
@@ -101,15 +113,15 @@ def deblend_candidates(seg: Segmentation, *, min_area_px: int = 8,
     if seg.regions is None or seg.labels is None:
         return np.zeros(0, dtype=np.int64)
     u = units if units is not None else region_units(seg)
-    own = u["parent"] == np.arange(1, len(u["parent"]) + 1)
-    area = u["area_px"]
-    polar = 2.0 * np.pi * (u["mu_rr"] + u["mu_cc"] + 1.0 / 6.0) / np.maximum(area, 1)
-    l1, l2 = principal_moments(u["mu_rr"], u["mu_cc"], u["mu_rc"])
+    own = u.parent == np.arange(1, len(u.parent) + 1)
+    area = u.area_px
+    polar = 2.0 * np.pi * (u.mu_rr + u.mu_cc + 1.0 / 6.0) / np.maximum(area, 1)
+    l1, l2 = principal_moments(u.mu_rr, u.mu_cc, u.mu_rc)
     # an eccentricity needs an extent: a one-pixel unit is a candidate by its polar moment
     elongated = (moments_eccentricity(l1, l2) >= min_eccentricity) & (l1 > 0)
     shape = (polar >= polar_any) | ((polar >= min_polar) & elongated)
     ok = own & (area >= min_area_px) & (area <= max_area_px)
-    ok &= shape | (u["n_pieces"] > 1)
+    ok &= shape | (u.n_pieces > 1)
     return np.flatnonzero(ok) + 1
 
 
@@ -117,7 +129,7 @@ def deblend_regions(seg: Segmentation, views, labels: np.ndarray, *,
                     radii_mm: tuple[float, float] = (0.01, 2.0), max_components: int = 6,
                     gain: float = 0.3, noise_factor: float = 6.0,
                     min_visible: float = 0.25, min_radius_px: float = 1.0, pad_px: int = 2,
-                    units: dict | None = None) -> pd.DataFrame:
+                    units: RegionUnits | None = None) -> pd.DataFrame:
     """Split merged regions into the particle images they are made of.
 
     Parameters
@@ -176,7 +188,7 @@ def deblend_regions(seg: Segmentation, views, labels: np.ndarray, *,
         return empty
     units = units if units is not None else region_units(seg)
     # regions of similar size are fitted together (the patches are padded to the largest)
-    bb = units["bbox"][labels - 1]
+    bb = units.bbox[labels - 1]
     size = (bb[:, 2] - bb[:, 0] + 1 + 2 * pad_px) * (bb[:, 3] - bb[:, 1] + 1 + 2 * pad_px)
     labels = labels[np.argsort(size, kind="stable")]
     size = np.sort(size, kind="stable")
@@ -267,14 +279,14 @@ def _deblend_chunk(seg, units, views, labels, radii_mm, max_components, gain, no
     mm_px = float(seg.mm_per_px)
     r_lim = (max(radii_mm[0] / mm_px, min_radius_px), radii_mm[1] / mm_px)
     i = labels - 1
-    view = units["view"][i]
+    view = units.view[i]
     n_eff = w.sum(axis=1)
     noise_sse = noise_factor * n_eff * seg.noise[view] ** 2
     # K = 1 from the region's moments
-    mu_rr, mu_cc, mu_rc = units["mu_rr"][i], units["mu_cc"][i], units["mu_rc"][i]
-    r_bin, c_bin = units["row"][i], units["col"][i]
-    area = units["area_px"][i]
-    a0 = np.maximum(units["peak"][i] - seg.level[view], 1e-6)
+    mu_rr, mu_cc, mu_rc = units.mu_rr[i], units.mu_cc[i], units.mu_rc[i]
+    r_bin, c_bin = units.row[i], units.col[i]
+    area = units.area_px[i]
+    a0 = np.maximum(units.peak[i] - seg.level[view], 1e-6)
     r_cap = 1.5 * r_lim[1] + 2.0
     blur0 = np.full(len(i), 0.8)
     p1 = np.column_stack([r_bin, c_bin, np.sqrt(area / np.pi), blur0, a0, np.zeros(len(i))])
@@ -374,14 +386,14 @@ def _chunks(labels: np.ndarray, size: np.ndarray, budget: int):
         i0 = j
 
 
-def _piece_init(seg: Segmentation, units: dict, labels: np.ndarray, k: int,
+def _piece_init(seg: Segmentation, units: RegionUnits, labels: np.ndarray, k: int,
                 p_fallback: np.ndarray) -> np.ndarray:
     """Initial ``k``-disc parameters from the pieces of units cut into exactly ``k``
     pieces (their centroids and equivalent radii); ``p_fallback`` rows elsewhere."""
     p = p_fallback.copy()
     reg = seg.regions
-    parent = units["parent"]
-    sel = np.flatnonzero(units["n_pieces"][labels - 1] == k)
+    parent = units.parent
+    sel = np.flatnonzero(units.n_pieces[labels - 1] == k)
     if not len(sel):
         return p
     idx = np.flatnonzero(np.isin(parent, labels[sel]))
@@ -398,7 +410,7 @@ def _piece_init(seg: Segmentation, units: dict, labels: np.ndarray, k: int,
     return p
 
 
-def _gather(seg: Segmentation, units: dict, labels: np.ndarray, pad: int):
+def _gather(seg: Segmentation, units: RegionUnits, labels: np.ndarray, pad: int):
     """The fitted pixels of each unit: its own and the background within ``pad`` px
     (Chebyshev) of it, inside its bounding box grown by ``pad`` (clipped to the view),
     listed first in each row of the ``(B, P)`` arrays. Units within one pixel of the
@@ -409,17 +421,17 @@ def _gather(seg: Segmentation, units: dict, labels: np.ndarray, pad: int):
     labels = np.asarray(labels, dtype=np.int64)
     if not len(labels):
         return labels, None
-    bb = units["bbox"][labels - 1]
+    bb = units.bbox[labels - 1]
     P = int(((bb[:, 2] - bb[:, 0] + 1 + 2 * pad) * (bb[:, 3] - bb[:, 1] + 1 + 2 * pad)).max())
     B = len(labels)
     rc = np.zeros((B, P, 2))
     x = np.zeros((B, P))
     w = np.zeros((B, P))
     npx = np.zeros(B, dtype=np.int64)
-    parent0 = np.concatenate([[0], units["parent"]]).astype(np.int64)
+    parent0 = np.concatenate([[0], units.parent]).astype(np.int64)
     kernels.gather_kernel(seg.labels, seg.signal, np.asarray(seg.level, np.float64),
-                          parent0, labels, units["bbox"].astype(np.int64),
-                          units["view"].astype(np.int64), int(pad), rc, x, w, npx)
+                          parent0, labels, units.bbox.astype(np.int64),
+                          units.view.astype(np.int64), int(pad), rc, x, w, npx)
     ok = npx > 0
     if not ok.any():
         return labels[:0], None
@@ -459,12 +471,12 @@ def _overlap_area(r1, r2, d):
     return out
 
 
-def _centres_in_region(seg: Segmentation, units: dict, labels: np.ndarray, p: np.ndarray,
+def _centres_in_region(seg: Segmentation, units: RegionUnits, labels: np.ndarray, p: np.ndarray,
                        k: int) -> np.ndarray:
     """(B, k): whether each disc centre falls on a pixel of its unit (or next to one)."""
     row, col, *_ = _unpack(p, k)
-    view = units["view"][labels - 1]
-    parent0 = np.concatenate([[0], units["parent"]])
+    view = units.view[labels - 1]
+    parent0 = np.concatenate([[0], units.parent])
     n_v, n_r, n_c = seg.labels.shape
     out = np.zeros((len(p), k), dtype=bool)
     for dr in (-1, 0, 1):

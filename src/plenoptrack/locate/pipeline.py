@@ -460,7 +460,7 @@ def _deblend(pool: ParticlePool, seg: Segmentation, views: Views, setup: _Setup,
     info.n_deblend_candidates = len(cand)
     if not len(new):
         return 0
-    parent = units["parent"]
+    parent = units.parent
     split = np.flatnonzero(np.isin(parent[pool.images["region"].to_numpy(np.int64) - 1],
                                    new["region"].to_numpy()))
     touched = pool.retire(split)
