@@ -191,25 +191,21 @@ def test_camera_only_in_the_calibration_file(rig, capsys):
 
     zs = np.linspace(-12.0, -8.0, 5)
     ok(capsys, "focal-stack", d / "raw.tif", "-m", d / "mla.json", "-c", cal, "--white",
-       d / "white.tif", "--z-min", -12, "--z-max", -8, "--n", 5, "-o", d / "cstack.tif")
+       d / "white.tif", "--z-min", -12, "--z-max", -8, "--dz", 1, "-o", d / "cstack.tif")
     tab = pd.read_csv(d / "cstack.csv")
-    assert list(tab.columns) == ["index", "shift_px", "alpha", "z_mm"]
+    assert list(tab.columns) == ["index", "z_mm"]
     np.testing.assert_allclose(tab["z_mm"], zs)
-    assert tab["alpha"].isna().all()
-    k = cam.optics.l_i / cam.microlens_array.focal_length_mm
-    o = view_offsets(11)
-    rad = 0.5 * cam.aperture_diameter_mm * cam.microlens_array.focal_length_mm / \
-        cam.optics.l_i / cam.sensor.pixel_pitch_mm
-    ratio = (effective_offsets(o, rad) * o).sum() / (o * o).sum()
-    np.testing.assert_allclose(
-        tab["shift_px"], ratio * shift_from_alpha(cam.optics.alpha_from_z(zs), k), rtol=1e-3)
+    desc = tiff_desc(d / "cstack.tif")
+    grid = desc["grid"]
+    assert desc["z_frame"] == "target (calibration)" and grid["step_mm"] > 0
     stack = tifffile.imread(d / "cstack.tif")
+    assert stack.shape == (5, grid["n_rows"], grid["n_cols"])
     assert int(np.argmax(np.nanmax(stack, axis=(1, 2)))) == 2  # z = -10 mm
     msg = ok(capsys, "refocus", d / "raw.tif", "-m", d / "mla.json", "-c", cal, "--white",
              d / "white.tif", "--z-mm", -10, "-o", d / "cz.tif")
     assert "thinlens calibration" in msg
     np.testing.assert_array_equal(tifffile.imread(d / "cz.tif"), stack[2])
-    assert tiff_desc(d / "cz.tif")["shift_px"] == pytest.approx(tab["shift_px"][2])
+    assert tiff_desc(d / "cz.tif")["grid"] == grid
     fails(capsys, "focal-stack", d / "raw.tif", "-m", d / "mla.json", "-c", cal, "--z-min",
           -30, "--z-max", 0, "-o", d / "bad.tif", match="outside the calibrated depth range")
     assert not (d / "bad.tif").exists()

@@ -94,6 +94,9 @@ def _table() -> dict[str, list[tuple[Any, ...]]]:
         "plenoptrack.lightfield.views:_apply_weights": [
             (A(f4, 2), A(i8, 2), A(f8, 2), A(f4, 2)),
         ],
+        "plenoptrack.calibration._stack_kernels:object_plane_kernel": [
+            (A(f4, 3), A(f8, 1), A(f8, 3), A(f8, 3), f8, f8, A(f4, 2)),
+        ],
         "plenoptrack._shared._threshold_kernels:otsu_counts": [(A(i8, 1), A(f8, 1)),
                                                                 (A(i8, 1), A(f4, 1))],
         "plenoptrack._shared._background_kernels:flatten_kernel": [(A(f4, 3), i8, A(f4, 3)),

@@ -12,6 +12,7 @@ The stage, in pipeline order (Hall (2019) Chapter III, Appendix B):
 ``fit``           :func:`calibrate` -- the whole calibration; :func:`select_order`
 ``file``          :class:`CalibrationFile` -- the saved calibration
 ``sampler``       :class:`CalibratedSampler` -- refocusing through a calibration
+``stack``         :func:`object_focal_stack` -- focal stacks on one target-frame mm grid
 
 References
 ----------
@@ -44,6 +45,13 @@ from plenoptrack.calibration.models import (
 )
 from plenoptrack.calibration.models.fitting import fit_model
 from plenoptrack.calibration.sampler import CalibratedSampler
+from plenoptrack.calibration.stack import (
+    ObjectGrid,
+    ObjectStack,
+    iter_object_planes,
+    object_focal_stack,
+    object_grid,
+)
 from plenoptrack.calibration.targets import associate_grid, detect_target, find_dots
 
 __all__ = ["DLFC", "METHODS", "VDW", "BatchTriangulation", "CalibratedSampler",
@@ -51,4 +59,5 @@ __all__ = ["DLFC", "METHODS", "VDW", "BatchTriangulation", "CalibratedSampler",
            "ThinLensModel", "Triangulation", "associate_grid", "calibrate", "detect_target",
            "diagnose", "dot_table", "exponents", "find_dots", "fit_model", "heldout_errors",
            "measure_stack_dots", "measure_targets", "read_manifest", "reconcile_planes",
-           "select_order", "write_report"]
+           "select_order", "write_report", "ObjectGrid", "ObjectStack", "iter_object_planes",
+           "object_focal_stack", "object_grid"]

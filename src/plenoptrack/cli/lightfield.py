@@ -250,9 +250,11 @@ def refocus_cmd(
     Pixel (row, col) is at micro-image-centre sensor position (x0_px + col*step_px,
     y0_px + row*step_px) and, with optics, at (s', t') = (s0 + col*step, t0 + row*step)
     mm on the refocus plane (given in the TIFF description with the shift_px used and,
-    where known, alpha and z_mm). With -c and --z-mm the plane is Z in the target frame
-    and pixel (s', t') shows the object point the centre view sees there; the
-    calibration's ray mapping corrects distortion and misalignment.
+    where known, alpha and z_mm). With -c and --z-mm the plane is Z in the target frame on
+    a grid of target-frame millimetres, pixel (row, col) at X = x0_mm + col*step_mm,
+    Y = y0_mm + row*step_mm (the calibrated field at one view pixel, --supersample times
+    finer; the grid is in the description): the calibration's ray mapping corrects
+    distortion and misalignment, and every depth shares the grid.
     """
     given = [v for v in (alpha, z_mm, shift_px) if v is not None]
     if len(given) != 1:
@@ -266,36 +268,30 @@ def refocus_cmd(
     inp = load_inputs(mla, camera=camera, calibration=calibration,
                       need_optics=z_mm is not None)
     cal = inp.calibration
-    smp = None
     if cal is not None and z_mm is not None:
-        from plenoptrack.calibration.sampler import CalibratedSampler
-
         _check_calibrated_depths(cal, [z_mm], calibration, "--z-mm")
-        smp = CalibratedSampler(cal.model, float(z_mm))
-    elif z_mm is not None:
+        lf = _load(raw, inp, white, dark, samples1d)
+        from plenoptrack.lightfield import perspective_views
+
+        _write_object_stack(out, None, perspective_views(lf), cal, [float(z_mm)],
+                            calibration, supersample)
+        typer.echo(f"refocused at Z = {z_mm:g} mm ({cal.method} calibration, target-frame "
+                   f"grid) -> {out}")
+        return
+    if z_mm is not None:
         _check_real_images(inp, [z_mm])
     lf = _load(raw, inp, white, dark, samples1d)
     from plenoptrack.io import write_tiff
     from plenoptrack.lightfield import perspective_views, refocus, refocus_plane
 
     v = perspective_views(lf)
-    if smp is not None:
-        plane = refocus_plane(v, sampler=smp)
-    else:
-        plane = refocus_plane(v, alpha, z_mm=z_mm, shift_px=shift_px)
+    plane = refocus_plane(v, alpha, z_mm=z_mm, shift_px=shift_px)
     img = refocus(v, sampler=plane.sampler, supersample=supersample)
     desc = {**_plane_desc(plane), **v.geometry(supersample)}
-    if smp is not None:
-        desc.update(z_frame="target (calibration)", calibration=str(calibration),
-                    method=cal.method)
-    elif "z_mm" in desc:
+    if "z_mm" in desc:
         desc["z_frame"] = "from the nominal focal plane (thin lens)"
     write_tiff(out, img, description=json.dumps(desc), metadata=None)
     what = f"shift_px = {plane.shift_px:.5g}"
-    if smp is not None:
-        typer.echo(f"refocused at Z = {z_mm:g} mm ({cal.method} calibration; {what}) "
-                   f"-> {out}")
-        return
     if math.isfinite(plane.alpha):
         what += f", alpha = {plane.alpha:.6f}"
     if math.isfinite(plane.z_mm):
@@ -321,7 +317,10 @@ def focal_stack_cmd(
     mla: MlaOpt,
     out: Annotated[Path, typer.Option("--out", "-o", help="Output multi-page TIFF; the "
                                       "plane table goes beside it as .csv.")],
-    n: Annotated[int, typer.Option("--n", help="Number of planes.")] = 11,
+    n: Annotated[int | None, typer.Option("--n", help="Number of planes (default 11).")] = None,
+    dz: Annotated[float | None, typer.Option(
+        "--dz", help="Plane spacing, mm, instead of --n (with --z-min/--z-max): planes "
+        "z-min, z-min + dz, ... up to z-max.")] = None,
     alpha_min: Annotated[float | None, typer.Option(help="First alpha.")] = None,
     alpha_max: Annotated[float | None, typer.Option(help="Last alpha.")] = None,
     z_min: Annotated[float | None, typer.Option(
@@ -341,9 +340,12 @@ def focal_stack_cmd(
     """Refocused planes evenly spaced in alpha, z or shift, as a multi-page float32 TIFF
     plus STACK.csv (index,shift_px,alpha[,z_mm]; z_mm when the optics are known).
 
-    With -c and --z-min/--z-max each plane is refocused through the calibration (Z in the
-    target frame); otherwise z planes are thin lens. Alpha and shift planes need no
-    optics (alpha is then in pixel units, not the physical alpha).
+    With -c and --z-min/--z-max each plane is the object-space plane Z of the target
+    frame, refocused through the calibration onto one grid of target-frame millimetres
+    for every plane (as refocus -c --z-mm; the grid is in the description, STACK.csv is
+    index,z_mm), so a particle does not drift sideways through the stack; the planes are
+    written one at a time. Otherwise z planes are thin lens. Alpha and shift planes need
+    no optics (alpha is then in pixel units, not the physical alpha).
     """
     ranges = {"alpha": (alpha_min, alpha_max), "z": (z_min, z_max),
               "shift": (shift_min, shift_max)}
@@ -353,10 +355,19 @@ def focal_stack_cmd(
                                "--z-max, or --shift-min and --shift-max")
     by = used[0]
     lo, hi = ranges[by]
-    if n < 1:
-        raise PlenoptrackError(f"--n must be at least 1, got {n}")
     if not (math.isfinite(lo) and math.isfinite(hi)):
         raise PlenoptrackError(f"the --{by}-min / --{by}-max values must be finite")
+    if dz is not None:
+        if n is not None or by != "z":
+            raise PlenoptrackError("--dz goes with --z-min/--z-max, instead of --n")
+        if not (math.isfinite(dz) and dz > 0 and hi >= lo):
+            raise PlenoptrackError(f"--dz must be positive and --z-max >= --z-min, got "
+                                   f"--dz {dz}, {lo} .. {hi}")
+        n = int(math.floor((hi - lo) / dz + 1e-9)) + 1
+        hi = lo + (n - 1) * dz
+    n = 11 if n is None else n
+    if n < 1:
+        raise PlenoptrackError(f"--n must be at least 1, got {n}")
     if by == "alpha" and not (lo > 0 and hi > 0):
         raise PlenoptrackError("alpha values must be positive")
     check_output(out)
@@ -368,11 +379,15 @@ def focal_stack_cmd(
     cal = inp.calibration if by == "z" else None
     kw: dict[str, Any]
     if cal is not None:
-        from plenoptrack.calibration.sampler import CalibratedSampler
-
         _check_calibrated_depths(cal, (lo, hi), calibration, "depth")
-        kw = {"samplers": [CalibratedSampler(cal.model, float(z)) for z in values]}
-    elif by == "z":
+        from plenoptrack.lightfield import perspective_views
+
+        v = perspective_views(_load(raw, inp, white, dark, samples1d))
+        _write_object_stack(out, table_path, v, cal, values, calibration, supersample)
+        typer.echo(f"{n} planes (Z {values[0]:.5g} .. {values[-1]:.5g} mm, target-frame "
+                   f"grid) -> {out}, {table_path}")
+        return
+    if by == "z":
         _check_real_images(inp, values)
         kw = {"z_mm": values}
     else:
@@ -390,10 +405,7 @@ def focal_stack_cmd(
     planes = {c: [_finite(float(x)) if c != "index" else int(x) for x in table[c]]
               for c in table.columns}
     desc: dict[str, Any] = {"planes": planes, **v.geometry(supersample)}
-    if cal is not None:
-        desc.update(z_frame="target (calibration)", calibration=str(calibration),
-                    method=cal.method)
-    elif "z_mm" in table:
+    if "z_mm" in table:
         desc["z_frame"] = "from the nominal focal plane (thin lens)"
     with atomic_path(out) as tmp_tif, atomic_path(table_path) as tmp_csv:
         tifffile.imwrite(tmp_tif, fs.images, description=json.dumps(desc), metadata=None)
@@ -401,6 +413,37 @@ def focal_stack_cmd(
     s = table["shift_px"]
     typer.echo(f"{n} planes (shift_px {s.iloc[0]:.5g} .. {s.iloc[-1]:.5g}) -> {out}, "
                f"{table_path}")
+
+
+def _write_object_stack(out: Path, table_path: Path | None, views, cal, z_mm, cal_path,
+                        supersample: int) -> None:
+    """Object-space planes through the calibration, on the default target-frame grid,
+    written to the TIFF ``out`` one page at a time (and their table to ``table_path``)."""
+    import numpy as np
+    import pandas as pd
+    import tifffile
+
+    from plenoptrack.calibration.stack import iter_object_planes, object_grid
+    from plenoptrack.io import atomic_path
+
+    grid = object_grid(views, cal, supersample=supersample)
+    zs = np.asarray(z_mm, dtype=float)
+    desc = {"planes": {"index": list(range(len(zs))), "z_mm": zs.tolist()},
+            "grid": grid.to_dict(), "z_frame": "target (calibration)",
+            "calibration": str(cal_path), "method": cal.method,
+            "pixel": "X = x0_mm + col * step_mm, Y = y0_mm + row * step_mm"}
+    if len(zs) == 1:
+        desc["z_mm"] = float(zs[0])
+    with progress("refocusing", len(zs)) as advance, atomic_path(out) as tmp_tif, \
+            tifffile.TiffWriter(tmp_tif) as tw:
+        for i, (_, img) in enumerate(iter_object_planes(views, cal, zs, grid=grid)):
+            tw.write(img, description=json.dumps(desc) if i == 0 else None,
+                     metadata=None, contiguous=True)
+            advance()
+    if table_path is not None:
+        with atomic_path(table_path) as tmp_csv:
+            pd.DataFrame({"index": np.arange(len(zs)), "z_mm": zs}).to_csv(tmp_csv,
+                                                                           index=False)
 
 
 def register(app: typer.Typer) -> None:
