@@ -18,7 +18,7 @@ from _cli import fails
 
 from plenoptrack.cli import app
 from plenoptrack.cli.common import flag_of as common_flag_of
-from plenoptrack.cli.locate import OPTION_OF, cli_error
+from plenoptrack.cli.locate import FOCUS_OPTION_OF, OPTION_OF, cli_error
 from plenoptrack.errors import ParameterError, PlenoptrackError
 from plenoptrack.locate.params import HELP, LocateParams
 
@@ -54,7 +54,7 @@ def test_locate_options_have_the_library_names_defaults_and_help():
     # every field is either an option or one of the listed internal parameters
     assert set(OPTION_OF) | NO_OPTION == names and not set(OPTION_OF) & NO_OPTION
     # every option is a field or one of the listed inputs / outputs
-    assert set(opts) == set(OPTION_OF.values()) | NOT_PARAMS
+    assert set(opts) == set(OPTION_OF.values()) | set(FOCUS_OPTION_OF.values()) | NOT_PARAMS
     for field_name, option in OPTION_OF.items():
         p = opts[option]
         default = tuple(p.default) if isinstance(p.default, list) else p.default
@@ -126,3 +126,19 @@ def test_the_command_line_starts_without_numerical_libraries():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          check=True).stdout.strip()
     assert out == "[]", out
+
+
+def test_focus_options_have_the_library_defaults():
+    """--method focus: every option sets a FocusParams field and defaults to it; those it
+    shares with the perspective method have one default."""
+    from plenoptrack.locate.params import FocusParams
+
+    opts = {p.name: p for p in _command("locate").params}
+    d = FocusParams()
+    names = {f.name for f in fields(FocusParams)}
+    assert set(FOCUS_OPTION_OF) <= names
+    for field_name, option in FOCUS_OPTION_OF.items():
+        want = getattr(d, field_name)
+        got = opts[option].default
+        assert (tuple(got) if isinstance(want, tuple) and got is not None else got) == want, \
+            field_name

@@ -18,3 +18,7 @@ CENTROID_METHODS = ("weighted", "binary")
 #: In-plane area estimators (``locate --size-method``), the default first: the integrated
 #: contrast, and the Otsu area of Hall (2019).
 SIZE_METHODS = ("contrast", "otsu")
+
+#: Particle-location methods (``locate --method``), the default first: perspective shifts
+#: (Hall (2019) Chapter V) and depth from focus (Chapter IV).
+LOCATE_METHODS = ("perspective", "focus")

@@ -218,3 +218,56 @@ def plot_particles(out_dir: str | os.PathLike, views: Views, particles: pd.DataF
     _centre_view(paths[0], views, t, mdl)
     _scatter_3d(paths[1], t)
     return paths
+
+
+def plot_focus_maps(out_dir: str | os.PathLike, result) -> list[Path]:
+    """Write ``projection.png`` and ``sharpness.png`` of depth from focus (Hall (2019)
+    Fig. 36): the minimum-intensity projection of the focal stack with the particles
+    found (circles of their diameter), and each pixel's largest Tenengrad over the stack.
+
+    Parameters
+    ----------
+    out_dir : path
+        Folder for the plots (created if missing).
+    result : plenoptrack.locate.focus.FocusResult
+
+    Returns
+    -------
+    list of Path
+    """
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise PlenoptrackError("plot folder is a file", out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise PlenoptrackError(f"cannot create the plot folder: {exc.strerror}", out) from exc
+    g = result.grid
+    extent = (g.x0_mm - g.step_mm / 2, g.x0_mm + (g.n_cols - 0.5) * g.step_mm,
+              g.y0_mm + (g.n_rows - 0.5) * g.step_mm, g.y0_mm - g.step_mm / 2)
+    paths = []
+    for name, img, title, cmap in (
+            ("projection.png", result.projection, "minimum-intensity projection", "gray"),
+            ("sharpness.png", np.sqrt(result.sharpness), "largest edge sharpness "
+             "(sqrt Tenengrad)", "magma")):
+        fig, ax = plt.subplots(figsize=(8, 8 * g.n_rows / max(g.n_cols, 1) + 0.8))
+        ax.imshow(img, cmap=cmap, extent=extent, interpolation="nearest")
+        p = result.particles
+        for x, y, d in zip(p["x_mm"], p["y_mm"], p["diameter_mm"], strict=True):
+            if np.isfinite(x) and np.isfinite(y):
+                ax.add_patch(plt.Circle((x, y), (d if np.isfinite(d) else 0.5) / 2,
+                                        fill=False, color="tab:cyan", lw=0.8))
+        ax.set_xlabel("X (mm)")
+        ax.set_ylabel("Y (mm)")
+        ax.set_title(f"{title}: {len(p)} particles")
+        path = out / name
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=120, format="png")
+        plt.close(fig)
+        paths.append(path)
+    return paths

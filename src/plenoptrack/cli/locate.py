@@ -19,8 +19,9 @@ import typer
 
 from plenoptrack.cli.common import check_output, load_inputs
 from plenoptrack.cli.common import cli_error as common_cli_error
+from plenoptrack.defaults import LOCATE_METHODS
 from plenoptrack.errors import PlenoptrackError
-from plenoptrack.locate.params import HELP, LocateParams
+from plenoptrack.locate.params import HELP, FocusParams, LocateParams
 
 #: LocateParams field -> the option that sets it (the parameter of :func:`locate_cmd`;
 #: its flag is the name with dashes). Fields not listed have no option.
@@ -34,7 +35,14 @@ OPTION_OF = {
     "seed": "seed",
 }
 
+#: FocusParams field -> the option that sets it (``--method focus``); z_lim_mm,
+#: samples1d and radii_mm share the options of LocateParams.
+FOCUS_OPTION_OF = {"dz_mm": "dz", "tile_px": "tile", "threshold_sigma": "threshold_sigma",
+                   "min_contrast": "min_contrast", "supersample": "supersample",
+                   "z_lim_mm": "z_lim", "samples1d": "samples1d", "radii_mm": "radii"}
+
 _D = LocateParams()  # the defaults
+_F = FocusParams()
 
 
 def cli_error(exc: PlenoptrackError, path=None) -> PlenoptrackError:
@@ -49,8 +57,9 @@ def locate_cmd(
                                               help="Calibration JSON.")],
     out: Annotated[Path, typer.Option("--out", "-o", help="Particles table (.csv or "
                                       ".parquet).")],
-    method: Annotated[str, typer.Option(help="perspective (the perspective-shift method "
-                                        "of Hall (2019)).")] = "perspective",
+    method: Annotated[str, typer.Option(help="perspective (perspective shifts, Hall (2019) "
+                                        "Ch. V) or focus (depth from focus, Ch. IV).")
+                      ] = LOCATE_METHODS[0],
     z_lim: Annotated[tuple[float, float] | None, typer.Option(
         "--z-lim", help=HELP["z_lim_mm"])] = _D.z_lim_mm,
     samples1d: Annotated[int, typer.Option(help=HELP["samples1d"])] = _D.samples1d,
@@ -88,11 +97,31 @@ def locate_cmd(
     plot: Annotated[Path | None, typer.Option(
         "--plot", help="Folder for centre_view.png and particles_3d.png.")] = None,
     seed: Annotated[int, typer.Option(help=HELP["seed"])] = _D.seed,
+    dz: Annotated[float | None, typer.Option(
+        "--dz", help="--method focus: plane spacing of the focal stack, mm (default: dz/20 "
+        "of the rig's depth resolution).")] = _F.dz_mm,
+    tile: Annotated[int, typer.Option(
+        help="--method focus: side of the threshold tiles, grid px.")] = _F.tile_px,
+    threshold_sigma: Annotated[float, typer.Option(
+        help="--method focus: particle pixels lie this many noise sigmas below their "
+        "tile's background ...")] = _F.threshold_sigma,
+    min_contrast: Annotated[float, typer.Option(
+        help="... and at least this fraction of it below.")] = _F.min_contrast,
+    supersample: Annotated[int, typer.Option(
+        help="--method focus: stack pixels per view pixel.")] = _F.supersample,
 ) -> None:
-    """Locate particles in 3D: position, in-plane size and shape, confidence (Hall (2019)
-    Ch. V)."""
-    if method != "perspective":
-        raise PlenoptrackError(f"--method {method!r} is not available (perspective)")
+    """Locate particles in 3D: position, in-plane size and shape, confidence.
+
+    --method perspective (default): particle images in the perspective views, clustered
+    and triangulated (Hall (2019) Ch. V). --method focus: depth from focus on a calibrated
+    focal stack (Ch. IV; --dz, --tile, --threshold-sigma, --min-contrast, --supersample;
+    --z-lim, --samples1d and --radii as for perspective, the other options do not apply):
+    the table has the same columns, n_views and rms_mm empty, plus focus_quality; --plot
+    writes the minimum-intensity and maximum-sharpness maps.
+    """
+    if method not in LOCATE_METHODS:
+        raise PlenoptrackError(f"--method must be one of {', '.join(LOCATE_METHODS)}, got "
+                               f"{method!r}")
     check_output(out)
     if images_out is not None:
         check_output(images_out)
@@ -109,6 +138,18 @@ def locate_cmd(
         params.validate()
     except PlenoptrackError as exc:
         raise cli_error(exc) from None
+    if method == "focus":
+        fparams = FocusParams(z_lim_mm=z_lim, dz_mm=dz, samples1d=samples1d,
+                              supersample=supersample, tile_px=tile,
+                              threshold_sigma=threshold_sigma, min_contrast=min_contrast,
+                              radii_mm=radii)
+        try:
+            fparams.validate()
+        except PlenoptrackError as exc:
+            raise common_cli_error(exc, None, FOCUS_OPTION_OF) from None
+        _run_focus(raw, mla, calibration, out, fparams, background=background, dark=dark,
+                   camera=camera, plot=plot)
+        return
     _run(raw, mla, calibration, out, params, background=background, dark=dark,
          camera=camera, images_out=images_out, plot=plot)
 
@@ -153,6 +194,50 @@ def _run(raw: Path, mla: Path, calibration: Path, out: Path, params: LocateParam
                f"({i.n_unassigned} unassigned) in {i.t_total_s:.2f} s -> {out} "
                f"(optics: F {i.focal_length_mm:g} mm f/{i.f_number:g}, "
                f"M {i.magnification:g})")
+
+
+def _frame_inputs(raw: Path, mla: Path, calibration: Path, camera: Path | None,
+                  background: Path | None, dark: Path | None):
+    """The inputs, the frame, its background and dark frame, checked against the grid."""
+    from plenoptrack.io import read_image
+
+    inp = load_inputs(mla, camera=camera, calibration=calibration)
+    img = read_image(raw)
+    inp.grid.check_image(img, raw)
+    bg = dk = None
+    if background is not None:
+        bg = read_image(background)
+        inp.grid.check_image(bg, background)
+    if dark is not None:
+        dk = read_image(dark)
+        inp.grid.check_image(dk, dark)
+    return inp, img, bg, dk
+
+
+def _run_focus(raw: Path, mla: Path, calibration: Path, out: Path, params: FocusParams, *,
+               background: Path | None, dark: Path | None, camera: Path | None,
+               plot: Path | None) -> None:
+    """``--method focus``: views, depth from focus, the table and the maps."""
+    from plenoptrack.io import write_table
+    from plenoptrack.locate.focus import locate_focus
+    from plenoptrack.locate.pipeline import frame_views
+
+    inp, img, bg, dk = _frame_inputs(raw, mla, calibration, camera, background, dark)
+    try:
+        views = frame_views(img, inp.grid, samples1d=params.samples1d, camera=inp.camera,
+                            background=bg, dark=dk, raw_path=raw)
+        res = locate_focus(views, inp.calibration, params=params)
+    except PlenoptrackError as exc:
+        raise cli_error(exc, raw) from None
+    write_table(out, res.particles)
+    if plot is not None:
+        from plenoptrack.plots import plot_focus_maps
+
+        plot_focus_maps(plot, res)
+    i = res.info
+    typer.echo(f"{i['n_particles']} particles by depth from focus ({i['n_planes']} planes, "
+               f"Z {res.z_mm[0]:g} .. {res.z_mm[-1]:g} mm every {i['dz_mm']:.3g} mm) in "
+               f"{i['t_total_s']:.2f} s -> {out}")
 
 
 def register(app: typer.Typer) -> None:

@@ -2,7 +2,8 @@
 
 :class:`LocateParams` holds every user parameter of :func:`plenoptrack.locate.locate`:
 those of Hall (2019) Table 10, the optics, and the tuned constants of the rejection rules
-(:mod:`plenoptrack.locate.filters`). The command line (``plenoptrack locate``) takes its
+(:mod:`plenoptrack.locate.filters`); :class:`FocusParams` those of depth from focus
+(:mod:`plenoptrack.locate.focus`). The command line (``plenoptrack locate``) takes its
 option defaults and help from here (:data:`HELP`).
 
 This module imports nothing heavy (no numpy, pandas, numba or scipy), so that the
@@ -27,7 +28,7 @@ from plenoptrack.errors import ParameterError
 if TYPE_CHECKING:
     from plenoptrack.camera import Camera
 
-__all__ = ["HELP", "LocateParams"]
+__all__ = ["HELP", "FocusParams", "LocateParams"]
 
 
 def _param(default: Any, help: str) -> Any:  # noqa: A002 - the CLI's word
@@ -267,3 +268,51 @@ class LocateParams:
 
 #: One-line help of each parameter (the command line's option help).
 HELP: dict[str, str] = {f.name: f.metadata["help"] for f in fields(LocateParams)}
+
+
+@dataclass(frozen=True)
+class FocusParams:
+    """Parameters of depth from focus (defaults shared with :class:`LocateParams` where
+    the meaning is the same)."""
+
+    #: Depth range of the stack, target frame, mm (default: the calibrated range).
+    z_lim_mm: tuple[float, float] | None = None
+    #: Plane spacing, mm (default: a twentieth of the rig's depth resolution dz, or of the
+    #: range when the optics are unknown).
+    dz_mm: float | None = None
+    #: Aperture diameter of the views, px (Hall (2019) samples1D).
+    samples1d: int = DEFAULT_SAMPLES1D
+    #: Grid pixels per view pixel of the stack.
+    supersample: int = 1
+    #: Side of the threshold tiles, grid px.
+    tile_px: int = 48
+    #: A particle pixel is this many noise sigmas below its tile's background.
+    threshold_sigma: float = 6.0
+    #: ... and at least this fraction of the background below it (0.5: the half-depth
+    #: edge of an opaque particle in focus, whose image is black).
+    min_contrast: float = 0.5
+    #: Least region area in the projection, grid px.
+    min_area_px: int = 6
+    #: Accepted particle radius, object mm (as the perspective method).
+    radii_mm: tuple[float, float] = LocateParams.__dataclass_fields__["radii_mm"].default
+    #: Candidates closer in depth than this many depth resolutions dz (and overlapping
+    #: in-plane) are one particle: the depth resolution is what focus can separate.
+    merge_dz: float = 1.0
+    #: True: dark particles on a bright background (backlit); False: bright on dark.
+    dark: bool = True
+
+    def validate(self) -> None:
+        """Raise :class:`~plenoptrack.errors.ParameterError` for impossible values."""
+        if self.z_lim_mm is not None and not (self.z_lim_mm[0] < self.z_lim_mm[1]):
+            raise ParameterError("z_lim_mm", f"must satisfy MIN < MAX, got {self.z_lim_mm}")
+        if self.dz_mm is not None and not (self.dz_mm > 0):
+            raise ParameterError("dz_mm", f"must be positive, got {self.dz_mm}")
+        for name in ("tile_px", "min_area_px", "supersample", "samples1d"):
+            if getattr(self, name) < 1:
+                raise ParameterError(name, f"must be >= 1, got {getattr(self, name)}")
+        if not (self.threshold_sigma > 0 and 0 <= self.min_contrast < 1):
+            raise ParameterError("threshold_sigma", "must be positive (and min_contrast in "
+                                 f"[0, 1)), got {self.threshold_sigma}, {self.min_contrast}")
+        lo, hi = self.radii_mm
+        if not (0 <= lo < hi):
+            raise ParameterError("radii_mm", f"must satisfy 0 <= MIN < MAX, got {self.radii_mm}")
