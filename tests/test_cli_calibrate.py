@@ -17,7 +17,6 @@ import pytest
 from _cli import fails, ok, sh
 
 from plenoptrack.camera import Camera
-from plenoptrack.io import read_image
 
 SPACING = 0.8
 
@@ -95,7 +94,9 @@ def test_refocus_through_calibration(chain, capsys):
              chain / "ref.tif", "-c", chain / "cal.json", "--z-mm", 3, "--white",
              chain / "white.tif")
     assert "dlfc calibration" in out
-    img = read_image(chain / "ref.tif")
+    import tifffile
+
+    img = tifffile.imread(chain / "ref.tif")  # NaN where no light arrives (field border)
     assert img.ndim == 2 and np.isfinite(img).mean() > 0.8
     # a sharp dark-dot card: a bimodal image with dark dots well below the card level
     v = img[np.isfinite(img)]

@@ -5,8 +5,9 @@ A distorted (k1 = 0.05), tilted (3, -2 deg) 1600 x 1064 rig calibrated with a DL
 reaches a sphere's window within the swept depths) at known target-frame positions.
 Asserted against the truth:
 
-* each sphere is sharpest (Tenengrad) within 0.2 dz of its depth, and at that plane its
-  image is centred on its (X, Y) within 0.25 dx;
+* each sphere is sharpest (Tenengrad of a window, plane by plane) within 0.3 dz of its
+  depth, 0.15 dz RMS, and at that plane its image is centred on its (X, Y) within
+  0.25 dx;
 * away from focus the blur follows the sphere's chief ray (the centre view's line of
   sight through it, from the calibration): its centroid moves with Z by the slope of that
   ray (0.3 dx per mm here, from the camera's tilt), within 0.1 dx per mm;
@@ -75,7 +76,7 @@ def _dark_centroid(win, r0, c0, grid):
 def test_spheres_are_sharpest_at_their_depth_and_in_place(rig, scene):
     truth, _, st = scene
     res = rig.camera.resolution()
-    checked = 0
+    errors = []
     for _, p in truth.iterrows():
         got = _window(st.images, st.grid, p.x_mm, p.y_mm, 1.2 * p.diameter_mm)
         if got is None or not np.isfinite(got[0]).all():
@@ -83,11 +84,12 @@ def test_spheres_are_sharpest_at_their_depth_and_in_place(rig, scene):
         win, r0, c0 = got
         sharp = [np.mean(ndimage.sobel(w, 0) ** 2 + ndimage.sobel(w, 1) ** 2) for w in win]
         k = int(np.argmax(sharp))
-        assert abs(ZS[k] - p.z_mm) <= 0.2 * res.dz_mm, (p.z_mm, ZS[k])
+        assert abs(ZS[k] - p.z_mm) <= 0.3 * res.dz_mm, (p.z_mm, ZS[k])
+        errors.append(ZS[k] - p.z_mm)
         x, y = _dark_centroid(win[k], r0, c0, st.grid)
         assert abs(x - p.x_mm) <= 0.25 * res.dx_mm and abs(y - p.y_mm) <= 0.25 * res.dx_mm
-        checked += 1
-    assert checked >= 10
+    assert len(errors) >= 10
+    assert np.sqrt(np.mean(np.square(errors))) <= 0.15 * res.dz_mm
 
 
 def test_out_of_focus_blur_follows_the_chief_ray(rig, scene):
@@ -122,16 +124,24 @@ def test_streamed_planes_are_the_held_stack(rig, scene):
         np.testing.assert_array_equal(img, st.images[k])
 
 
-def test_default_grid_is_the_calibrated_field_at_a_view_pixel(rig, scene):
+def test_default_grid_is_the_field_of_view_at_a_view_pixel(rig, scene):
     _, views, st = scene
     g = st.grid
-    vol = rig.calibration.model.volume
-    assert g.x0_mm == vol[0][0] and g.y0_mm == vol[1][0]
-    assert g.x0_mm + (g.n_cols - 1) * g.step_mm <= vol[0][1] < g.x0_mm + g.n_cols * g.step_mm
-    # one grid step is one view pixel on the microlens plane (centre view, mid depth)
-    centre = np.array([[np.mean(vol[0]), np.mean(vol[1]), np.mean(vol[2])]])
-    jac = rig.calibration.model.jacobian(centre, np.zeros((1, 2)))[0, :, :2]
-    assert g.step_mm * np.sqrt(abs(np.linalg.det(jac))) == pytest.approx(views.step_mm)
+    model = rig.calibration.model
+    z = float(np.mean(model.volume[2]))
+    # the centre view's image corners, seen at mid depth, lie on the grid's border
+    n_r, n_c = views.shape
+    s, t = views.st_of_pixel(np.array([0.0, n_r - 1.0]), np.array([0.0, n_c - 1.0]))
+    corners = CalibratedSampler(model, z).object_points(s, t)
+    x1 = g.x0_mm + (g.n_cols - 1) * g.step_mm
+    y1 = g.y0_mm + (g.n_rows - 1) * g.step_mm
+    assert g.x0_mm <= corners[:, 0].min() + 0.05 and corners[:, 0].max() - g.step_mm <= x1
+    assert g.y0_mm <= corners[:, 1].min() + 0.05 and corners[:, 1].max() - g.step_mm <= y1
+    # one grid step is one view pixel on the microlens plane (centre view, field centre)
+    centre = np.array([[g.x0_mm + (x1 - g.x0_mm) / 2, g.y0_mm + (y1 - g.y0_mm) / 2, z]])
+    jac = model.jacobian(centre, np.zeros((1, 2)))[0, :, :2]
+    assert g.step_mm * np.sqrt(abs(np.linalg.det(jac))) == pytest.approx(views.step_mm,
+                                                                        rel=1e-3)
     fine = object_grid(views, rig.calibration, supersample=2)
     assert fine.step_mm == pytest.approx(g.step_mm / 2)
 

@@ -86,28 +86,42 @@ def _model_of(calibration) -> LightFieldModel:
 
 def object_grid(views, calibration, *, supersample: int = 1,
                 z_mm: float | None = None) -> ObjectGrid:
-    """The default grid: the calibrated field (the X, Y extent of the calibration's
-    volume) at the object-space size of one view pixel, ``supersample`` times finer.
+    """The default grid: the field the views see at the middle of the calibrated depth
+    range (or at depth ``z_mm``), at the object-space size of one view pixel,
+    ``supersample`` times finer.
 
-    The pixel size is measured at the centre of the volume (or at depth ``z_mm``): a view
-    pixel ``views.step_mm`` on the microlens plane divided by ``|d s / d X|`` of the centre
-    view there.
+    The field is the bounding box of the object points the centre view sees along the
+    border of its image (through the calibration, extrapolated beyond the calibrated
+    dots as the perspective method's triangulation is); the pixel size is a view pixel
+    ``views.step_mm`` on the microlens plane divided by ``|d s / d X|`` of the centre
+    view at the middle of that field.
     """
+    from plenoptrack.calibration.sampler import CalibratedSampler
     from plenoptrack.lightfield.views import check_supersample
 
     k = check_supersample(supersample)
     model = _model_of(calibration)
     vol = np.asarray(model.volume, dtype=float)
     z = float(np.mean(vol[2]) if z_mm is None else z_mm)
-    centre = np.array([[np.mean(vol[0]), np.mean(vol[1]), z]])
+    n_r, n_c = views.shape
+    rows = np.concatenate([np.linspace(0, n_r - 1, 9), np.full(9, n_r - 1.0),
+                           np.linspace(0, n_r - 1, 9), np.zeros(9)])
+    cols = np.concatenate([np.zeros(9), np.linspace(0, n_c - 1, 9), np.full(9, n_c - 1.0),
+                           np.linspace(0, n_c - 1, 9)])
+    s, t = views.st_of_pixel(rows, cols)
+    xy = CalibratedSampler(model, z).object_points(s, t)
+    if not np.isfinite(xy).all():
+        raise PlenoptrackError("the calibration maps the views' border to no object point")
+    lo, hi = xy.min(axis=0), xy.max(axis=0)
+    centre = np.array([[(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, z]])
     jac = model.jacobian(centre, np.zeros((1, 2)))[0]
     scale = float(np.sqrt(abs(np.linalg.det(jac[:, :2]))))  # microlens mm per object mm
     if not (np.isfinite(scale) and scale > 0):
-        raise PlenoptrackError("the calibration gives no in-plane scale at the volume centre")
+        raise PlenoptrackError("the calibration gives no in-plane scale at the field centre")
     step = float(views.step_mm) / scale / k
-    n_cols = int(np.floor((vol[0, 1] - vol[0, 0]) / step)) + 1
-    n_rows = int(np.floor((vol[1, 1] - vol[1, 0]) / step)) + 1
-    return ObjectGrid(float(vol[0, 0]), float(vol[1, 0]), step, n_rows, n_cols)
+    n_cols = int(np.floor((hi[0] - lo[0]) / step)) + 1
+    n_rows = int(np.floor((hi[1] - lo[1]) / step)) + 1
+    return ObjectGrid(float(lo[0]), float(lo[1]), step, n_rows, n_cols)
 
 
 def iter_object_planes(views, calibration, z_mm, *, grid: ObjectGrid | None = None,
