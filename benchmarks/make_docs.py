@@ -23,7 +23,7 @@ HERE = Path(__file__).resolve().parent
 OUT = HERE.parent / "docs" / "benchmarks.md"
 
 #: Benchmark names in the order of their sections.
-ORDER = ("startup", "mla", "simulate", "lightfield", "calibration", "stack", "locate",
+ORDER = ("startup", "mla", "simulate", "lightfield", "calibration", "stack", "focus", "locate",
          "locate_speed",
          "locate_rigs", "segment_cluster", "shape", "letters_refocus")
 
