@@ -23,7 +23,7 @@ from plenoptrack.errors import PlenoptrackError
 from plenoptrack.io import read_json, write_json
 from plenoptrack.mla.grid import MicrolensGrid
 
-__all__ = ["FORMAT", "VERSION", "CalibrationFile"]
+__all__ = ["FORMAT", "VERSION", "CalibrationFile", "model_of"]
 
 #: Format name written into every calibration file.
 FORMAT = "plenoptrack.calibration"
@@ -115,3 +115,9 @@ class CalibrationFile:
                 f"calibration was made with another microlens grid (fingerprint "
                 f"{self.mla_fingerprint}, this grid {grid.fingerprint()}); recalibrate with "
                 f"this MLA file or use the MLA file of the calibration", source)
+
+
+def model_of(calibration: CalibrationFile | LightFieldModel) -> LightFieldModel:
+    """The light-field model of a calibration file, or the model itself: the functions that
+    need only the model accept either."""
+    return calibration.model if isinstance(calibration, CalibrationFile) else calibration

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from plenoptrack.calibration import _stack_kernels as kernels
-from plenoptrack.calibration.models.base import LightFieldModel
+from plenoptrack.calibration.file import model_of
 from plenoptrack.errors import ParameterError, PlenoptrackError
 
 __all__ = ["DEFAULT_NODE_PX", "ObjectGrid", "ObjectStack", "iter_object_planes",
@@ -80,10 +80,6 @@ class ObjectStack:
     grid: ObjectGrid
 
 
-def _model_of(calibration) -> LightFieldModel:
-    return getattr(calibration, "model", calibration)
-
-
 def object_grid(views, calibration, *, supersample: int = 1,
                 z_mm: float | None = None) -> ObjectGrid:
     """The default grid: the field the views see at the middle of the calibrated depth
@@ -100,7 +96,7 @@ def object_grid(views, calibration, *, supersample: int = 1,
     from plenoptrack.lightfield.views import check_supersample
 
     k = check_supersample(supersample)
-    model = _model_of(calibration)
+    model = model_of(calibration)
     vol = np.asarray(model.volume, dtype=float)
     z = float(np.mean(vol[2]) if z_mm is None else z_mm)
     n_r, n_c = views.shape
@@ -154,7 +150,7 @@ def iter_object_planes(views, calibration, z_mm, *, grid: ObjectGrid | None = No
     """
     from plenoptrack.lightfield.refocus import DEFAULT_MIN_WEIGHT, aperture_weights
 
-    model = _model_of(calibration)
+    model = model_of(calibration)
     if not views.has_optics:
         raise PlenoptrackError("an object-space focal stack needs views with optics "
                                "(their aperture and microlens coordinates in mm)")
@@ -180,10 +176,14 @@ def iter_object_planes(views, calibration, z_mm, *, grid: ObjectGrid | None = No
     n_v = len(uv)
     s0, t0 = views.st0_mm
     step = float(views.step_mm)
+    # every node through every view: the (X, Y) and (u, v) columns are the same for every
+    # plane, only Z changes
+    p_all = np.empty((n_v * xn.size, 3))
+    p_all[:, 0] = np.tile(xn.ravel(), n_v)
+    p_all[:, 1] = np.tile(yn.ravel(), n_v)
+    uv_all = np.repeat(uv, xn.size, axis=0)
     for z in zs:
-        pts = np.column_stack([xn.ravel(), yn.ravel(), np.full(xn.size, z)])
-        p_all = np.repeat(pts[None], n_v, axis=0).reshape(-1, 3)
-        uv_all = np.repeat(uv, len(pts), axis=0)
+        p_all[:, 2] = z
         st = model.project(p_all, uv_all).reshape(n_v, *xn.shape, 2)
         node_col = np.ascontiguousarray((st[..., 0] - s0) / step)
         node_row = np.ascontiguousarray((st[..., 1] - t0) / step)

@@ -158,24 +158,15 @@ def _run(raw: Path, mla: Path, calibration: Path, out: Path, params: LocateParam
          background: Path | None, dark: Path | None, camera: Path | None,
          images_out: Path | None, plot: Path | None) -> None:
     """Load the inputs, locate, write the outputs and print the summary line."""
-    from plenoptrack.io import read_image, write_table
+    from plenoptrack.io import write_table
     from plenoptrack.locate.pipeline import frame_views, locate_views
 
-    inp = load_inputs(mla, camera=camera, calibration=calibration)
+    inp, img, bg, dk = _frame_inputs(raw, mla, calibration, camera, background, dark)
     grid, cam, cal = inp.grid, inp.camera, inp.calibration
     try:
         params = params.with_optics(cam)
     except PlenoptrackError as exc:
         raise cli_error(exc, inp.camera_source) from None
-    img = read_image(raw)
-    grid.check_image(img, raw)
-    bg = dk = None
-    if background is not None:
-        bg = read_image(background)
-        grid.check_image(bg, background)
-    if dark is not None:
-        dk = read_image(dark)
-        grid.check_image(dk, dark)
     try:
         views = frame_views(img, grid, samples1d=params.samples1d, camera=cam,
                             background=bg, dark=dk, raw_path=raw)

@@ -42,6 +42,7 @@ import numpy as np
 import pandas as pd
 
 from plenoptrack._shared.regions import label
+from plenoptrack.calibration.file import model_of
 from plenoptrack.calibration.stack import ObjectGrid, iter_object_planes, object_grid
 from plenoptrack.errors import ParameterError
 from plenoptrack.locate.params import FocusParams
@@ -84,9 +85,10 @@ def tenengrad(plane: np.ndarray) -> np.ndarray:
     from scipy import ndimage
 
     valid = np.isfinite(plane)
-    filled = np.where(valid, plane, np.nanmedian(plane) if valid.any() else 0.0)
-    gx = ndimage.sobel(filled.astype(np.float64), 1)
-    gy = ndimage.sobel(filled.astype(np.float64), 0)
+    # the fill value never reaches the result: every pixel near an invalid one is zeroed
+    filled = np.where(valid, plane, 0.0).astype(np.float64)
+    gx = ndimage.sobel(filled, 1)
+    gy = ndimage.sobel(filled, 0)
     ok = ndimage.minimum_filter(valid, size=3, mode="constant", cval=False)
     return np.where(ok, gx * gx + gy * gy, 0.0)
 
@@ -149,7 +151,7 @@ def locate_focus(views, calibration, *, params: FocusParams | None = None,
 
     p = params or FocusParams()
     p.validate()
-    model = getattr(calibration, "model", calibration)
+    model = model_of(calibration)
     t0 = time.perf_counter()
     vol = np.asarray(model.volume, dtype=float)
     lo, hi = p.z_lim_mm if p.z_lim_mm is not None else (float(vol[2, 0]), float(vol[2, 1]))

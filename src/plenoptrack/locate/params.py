@@ -28,6 +28,9 @@ from plenoptrack.errors import ParameterError
 if TYPE_CHECKING:
     from plenoptrack.camera import Camera
 
+#: Accepted particle radius MIN MAX, object mm (both methods).
+DEFAULT_RADII_MM = (0.01, 2.0)
+
 __all__ = ["HELP", "FocusParams", "LocateParams"]
 
 
@@ -134,7 +137,7 @@ class LocateParams:
         None, "Depth bounds MIN MAX, mm (default: the calibrated range).")
     samples1d: int = _param(DEFAULT_SAMPLES1D, "Aperture diameter of the views used.")
     radii_mm: tuple[float, float] = _param(
-        (0.01, 2.0), "Particle-image radius MIN MAX, object mm.")
+        DEFAULT_RADII_MM, "Particle-image radius MIN MAX, object mm.")
     focal_length_mm: float | None = _param(
         None, "Main-lens focal length for the clustering planes and size threshold, mm "
         "(default: the camera's).")
@@ -195,15 +198,12 @@ class LocateParams:
         ParameterError
             Naming the first parameter whose value is impossible.
         """
-        lo, hi = self.radii_mm
-        if not (0 <= lo < hi):
-            raise ParameterError("radii_mm", f"must satisfy 0 <= MIN < MAX, got "
-                                 f"{self.radii_mm}")
+        _check_shared(self)
         e0, e1 = self.eccentricity
         if not (0 <= e0 < e1 <= 1):
             raise ParameterError("eccentricity", f"must satisfy 0 <= MIN < MAX <= 1, got "
                                  f"{self.eccentricity}")
-        for name, least in (("samples1d", 1), ("cluster_planes", 1), ("min_views", 2),
+        for name, least in (("cluster_planes", 1), ("min_views", 2),
                             ("threshold_window_px", 3), ("max_rounds", 1)):
             val = getattr(self, name)
             if not val >= least:
@@ -222,8 +222,6 @@ class LocateParams:
         if self.size_method not in SIZE_METHODS:
             raise ParameterError("size_method", f"must be one of {', '.join(SIZE_METHODS)}, "
                                  f"got {self.size_method!r}")
-        if self.z_lim_mm is not None and not (self.z_lim_mm[0] < self.z_lim_mm[1]):
-            raise ParameterError("z_lim_mm", f"must satisfy MIN < MAX, got {self.z_lim_mm}")
         ra, re = self.restrict_shape
         if not (ra >= 0 and re >= 0):
             raise ParameterError("restrict_shape", f"must be >= 0, got {self.restrict_shape}")
@@ -294,7 +292,7 @@ class FocusParams:
     #: Least region area in the projection, grid px.
     min_area_px: int = 6
     #: Accepted particle radius, object mm (as the perspective method).
-    radii_mm: tuple[float, float] = LocateParams.__dataclass_fields__["radii_mm"].default
+    radii_mm: tuple[float, float] = DEFAULT_RADII_MM
     #: Candidates closer in depth than this many depth resolutions dz (and overlapping
     #: in-plane) are one particle: the depth resolution is what focus can separate.
     merge_dz: float = 1.0
@@ -303,16 +301,28 @@ class FocusParams:
 
     def validate(self) -> None:
         """Raise :class:`~plenoptrack.errors.ParameterError` for impossible values."""
-        if self.z_lim_mm is not None and not (self.z_lim_mm[0] < self.z_lim_mm[1]):
-            raise ParameterError("z_lim_mm", f"must satisfy MIN < MAX, got {self.z_lim_mm}")
+        _check_shared(self)
         if self.dz_mm is not None and not (self.dz_mm > 0):
             raise ParameterError("dz_mm", f"must be positive, got {self.dz_mm}")
-        for name in ("tile_px", "min_area_px", "supersample", "samples1d"):
+        for name in ("tile_px", "min_area_px", "supersample"):
             if getattr(self, name) < 1:
                 raise ParameterError(name, f"must be >= 1, got {getattr(self, name)}")
-        if not (self.threshold_sigma > 0 and 0 <= self.min_contrast < 1):
-            raise ParameterError("threshold_sigma", "must be positive (and min_contrast in "
-                                 f"[0, 1)), got {self.threshold_sigma}, {self.min_contrast}")
-        lo, hi = self.radii_mm
-        if not (0 <= lo < hi):
-            raise ParameterError("radii_mm", f"must satisfy 0 <= MIN < MAX, got {self.radii_mm}")
+        if not self.threshold_sigma > 0:
+            raise ParameterError("threshold_sigma", f"must be positive, got "
+                                 f"{self.threshold_sigma}")
+        if not 0 <= self.min_contrast < 1:
+            raise ParameterError("min_contrast", f"must lie in [0, 1), got "
+                                 f"{self.min_contrast}")
+
+
+def _check_shared(params: LocateParams | FocusParams) -> None:
+    """The checks of the parameters both methods have: ``z_lim_mm``, ``samples1d``,
+    ``radii_mm``."""
+    if params.z_lim_mm is not None and not (params.z_lim_mm[0] < params.z_lim_mm[1]):
+        raise ParameterError("z_lim_mm", f"must satisfy MIN < MAX, got {params.z_lim_mm}")
+    if not params.samples1d >= 1:
+        raise ParameterError("samples1d", f"must be >= 1, got {params.samples1d}")
+    lo, hi = params.radii_mm
+    if not (0 <= lo < hi):
+        raise ParameterError("radii_mm", f"must satisfy 0 <= MIN < MAX, got "
+                             f"{params.radii_mm}")

@@ -55,6 +55,7 @@ import numpy as np
 import pandas as pd
 
 from plenoptrack.calibration import CalibrationFile, LightFieldModel
+from plenoptrack.calibration.file import model_of
 from plenoptrack.camera import Camera, ThinLens, choose_camera
 from plenoptrack.defaults import DEFAULT_SAMPLES1D
 from plenoptrack.errors import ParameterError
@@ -280,7 +281,7 @@ def locate(
     camera, _ = choose_camera(camera, stored)
     views = frame_views(raw, grid, samples1d=params.samples1d, camera=camera,
                         background=background, dark=dark, raw_path=raw_path)
-    model = calibration.model if isinstance(calibration, CalibrationFile) else calibration
+    model = model_of(calibration)
     return locate_views(views, model, params=params)
 
 
