@@ -25,7 +25,7 @@ OUT = HERE.parent / "docs" / "benchmarks.md"
 #: Benchmark names in the order of their sections.
 ORDER = ("startup", "mla", "simulate", "lightfield", "calibration", "stack", "focus", "locate",
          "locate_speed",
-         "locate_rigs", "segment_cluster", "shape", "letters_refocus")
+         "locate_rigs", "segment_cluster", "shape", "letters_refocus", "track")
 
 
 def _cell(v) -> str:

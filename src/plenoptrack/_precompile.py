@@ -65,6 +65,10 @@ CALLEES: frozenset[str] = frozenset({
     "plenoptrack.simulate.render:_point_weight",
     "plenoptrack.simulate.render:_surface_hit",
     "plenoptrack.simulate.render:_uniform",
+    "plenoptrack.track._link_kernels:best_estimate_costs",
+    "plenoptrack.track._link_kernels:fill_pairs",
+    "plenoptrack.track._link_kernels:lsap",
+    "plenoptrack.track._link_kernels:nearest_distance",
 })
 
 #: Kernels called from Python that no verb calls with a fixed signature; compiled on
@@ -183,6 +187,15 @@ def _table() -> dict[str, list[tuple[Any, ...]]]:
             (A(f8, 1), A(i8, 1), i8, A(f4, 2), A(f8, 2), A(i8, 1), A(i8, 1), A(f8, 2),
              A(i8, 1), A(i8, 1), A(f8, 1)),
         ],
+        # track (and evaluate.score_tracks through track.match_points)
+        "plenoptrack.track._link_kernels:link_all": [
+            (A(f8, 2), A(f8, 1), A(i8, 1), A(i8, 1), A(f8, 1), i8, b1, i8, f8),
+        ],
+        "plenoptrack.track._link_kernels:candidate_pairs": [(A(f8, 2), A(f8, 2), A(i8, 1))],
+        "plenoptrack.track._link_kernels:solve_assignment": [
+            (A(i8, 1), A(i8, 1), A(f8, 1), i8, i8, f8),
+        ],
+        "plenoptrack.track._link_kernels:greedy": [(A(i8, 1), A(i8, 1), A(f8, 1), i8, i8)],
     }
 
 

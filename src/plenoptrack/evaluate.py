@@ -9,6 +9,9 @@ benchmarks and experiment planning use one mechanism:
   calibration -- what a user does in the lab, on known optics.
 * :func:`score_particles` matches located particles to the simulator's spheres and
   reports yield, ghosts and the error statistics the issues ask for.
+* :func:`score_tracks` matches found tracks to true trajectories, frame by frame, and
+  reports link precision and recall, track purity and completeness, the fraction of
+  complete tracks and the RMS velocity error per axis (``docs/tracking.md``).
 * :func:`clean_views` and :func:`visible_views` count, per sphere, the views in which its
   image can be segmented at all (a property of the scene, not of the method).
 """
@@ -27,8 +30,8 @@ from scipy.spatial import cKDTree
 
 from plenoptrack.camera import Camera
 
-__all__ = ["CalibratedRig", "Score", "clean_views", "score_particles",
-           "simulated_calibration", "visible_views"]
+__all__ = ["CalibratedRig", "Score", "TrackScore", "clean_views", "score_particles",
+           "score_tracks", "simulated_calibration", "visible_views"]
 
 
 @dataclass
@@ -45,6 +48,9 @@ class CalibratedRig:
     calibration : CalibrationFile
     diagnostics : Diagnostics
     tilt_deg, translation_mm : the rig pose used for every rendered scene.
+    targets : list of TargetImage
+        The rendered dot cards and their spacing (mm), when kept
+        (``simulated_calibration(keep_targets=True)``; :meth:`refit`).
     """
 
     camera: Camera
@@ -54,6 +60,21 @@ class CalibratedRig:
     diagnostics: Any
     tilt_deg: tuple[float, float] = (0.0, 0.0)
     translation_mm: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    targets: tuple[list, float] | None = None
+
+    def refit(self, method: str, order: int | str = "auto") -> CalibratedRig:
+        """The same rig calibrated from the same dot cards by another method."""
+        from plenoptrack.calibration import calibrate
+
+        if self.targets is None:
+            raise ValueError("the dot cards were not kept: simulated_calibration("
+                             "keep_targets=True)")
+        images, spacing = self.targets
+        cal, diag, _ = calibrate(images, self.grid, spacing_mm=spacing, method=method,
+                                 order=order, camera=self.camera, white=self.white,
+                                 heldout=False)
+        return CalibratedRig(self.camera, self.grid, self.white, cal, diag, self.tilt_deg,
+                             self.translation_mm, self.targets)
 
     def render(self, scene, **kw):
         """Render ``scene`` with the rig's pose (keywords as :func:`render`)."""
@@ -77,6 +98,7 @@ def simulated_calibration(
     rays_per_pixel: int = 16,
     seed: int = 0,
     heldout: bool = False,
+    keep_targets: bool = False,
 ) -> CalibratedRig:
     """Render a white image and a dot-card traverse, and calibrate from them.
 
@@ -84,7 +106,8 @@ def simulated_calibration(
     which the simulator places at the camera's nominal focal plane for zero pose); the
     target frame of the result is therefore the simulator's target frame up to the
     choice of origin dot (the card's (0, 0) dot when it is imaged nearest the sensor
-    centre, as for an untranslated rig).
+    centre, as for an untranslated rig). ``keep_targets``: keep the rendered cards in the
+    result, so that :meth:`CalibratedRig.refit` can calibrate them by another method.
     """
     from plenoptrack.calibration import TargetImage, calibrate
     from plenoptrack.mla import calibrate_white
@@ -102,7 +125,8 @@ def simulated_calibration(
     cal, diag, _ = calibrate(images, grid, spacing_mm=spacing_mm, method=method, order=order,
                              camera=camera, white=white, heldout=heldout)
     return CalibratedRig(camera, grid, white, cal, diag, tuple(tilt_deg),
-                         tuple(translation_mm))
+                         tuple(translation_mm),
+                         (images, float(spacing_mm)) if keep_targets else None)
 
 
 @dataclass
@@ -246,3 +270,182 @@ def visible_views(truth: pd.DataFrame, model, views, *, magnification: float,
             out[i] += bool(valid[m, r0:r1 + 1, c0:c1 + 1].all())
     return out
 
+
+
+@dataclass
+class TrackScore:
+    """Found tracks against the true trajectories (:func:`score_tracks`).
+
+    Attributes
+    ----------
+    n_true_links : int
+        Linkable true links: pairs of consecutive matched detections of one true particle
+        (the links a perfect linker could make from these detections).
+    n_found_links, n_correct_links : int
+        Links of the found tracks (consecutive detections of one track), and those whose
+        two ends match one true particle at consecutive matched detections of it.
+    link_precision, link_recall : float
+        Correct / found links, correct / linkable true links.
+    purity : float
+        Detections that belong to their track's dominant true particle / all detections
+        of the found tracks.
+    completeness : float
+        Target effectiveness: for each true particle, the detections of it in the one
+        found track that holds most of them; their sum / all true detections.
+    complete_fraction : float
+        True particles one found track follows through every frame of the truth.
+    detection_yield : float
+        Matched / true detections.
+    rms_velocity_mm_s : (float, float, float)
+        RMS error of ``u, v, w`` (found - true) over the matched detections with finite
+        velocities, mm/s (NaN when the tables lack them).
+    n_tracks, n_particles : int
+        Found tracks, true particles.
+    matched : DataFrame
+        Per found detection (the rows of the tracks table, its order): ``true_particle``
+        (-1 unmatched), ``true_row`` (row of the truth table, -1).
+    """
+
+    n_true_links: int
+    n_found_links: int
+    n_correct_links: int
+    link_precision: float
+    link_recall: float
+    purity: float
+    completeness: float
+    complete_fraction: float
+    detection_yield: float
+    rms_velocity_mm_s: tuple[float, float, float]
+    n_tracks: int
+    n_particles: int
+    matched: pd.DataFrame = field(repr=False, default_factory=pd.DataFrame)
+
+    def summary(self) -> dict[str, float]:
+        """The figures as a flat dict (for benchmark tables)."""
+        u, v, w = self.rms_velocity_mm_s
+        return {"link_precision": self.link_precision, "link_recall": self.link_recall,
+                "purity": self.purity, "completeness": self.completeness,
+                "complete_fraction": self.complete_fraction,
+                "detection_yield": self.detection_yield, "rms_u_mm_s": u, "rms_v_mm_s": v,
+                "rms_w_mm_s": w, "n_tracks": self.n_tracks, "n_particles": self.n_particles}
+
+
+def _match_frames(tracks: pd.DataFrame, truth: pd.DataFrame, radius) -> np.ndarray:
+    """Truth row matched to each tracks row (-1), frame by frame."""
+    from plenoptrack.track import match_points
+
+    cols = ["x_mm", "y_mm", "z_mm"]
+    fa, fb = tracks["frame"].to_numpy(np.int64), truth["frame"].to_numpy(np.int64)
+    pa, pb = tracks[cols].to_numpy(float), truth[cols].to_numpy(float)
+    oa, ob = np.argsort(fa, kind="stable"), np.argsort(fb, kind="stable")
+    ua, sa = np.unique(fa[oa], return_index=True)
+    ub, sb = np.unique(fb[ob], return_index=True)
+    ea, eb = np.append(sa[1:], len(oa)), np.append(sb[1:], len(ob))
+    where_b = dict(zip(ub.tolist(), range(len(ub)), strict=True))
+    out = np.full(len(fa), -1, np.int64)
+    for k, f in enumerate(ua.tolist()):
+        q = where_b.get(f)
+        if q is None:
+            continue
+        ra, rb = oa[sa[k]:ea[k]], ob[sb[q]:eb[q]]
+        ia, ib = match_points(pa[ra], pb[rb], radius)
+        out[ra[ia]] = rb[ib]
+    return out
+
+
+def _dominant(group: np.ndarray, label: np.ndarray, n_groups: int) -> np.ndarray:
+    """For each group, the count of its most frequent label (labels >= 0 only)."""
+    keep = label >= 0
+    g, lab = group[keep], label[keep]
+    best = np.zeros(n_groups, np.int64)
+    if len(g):
+        pairs, counts = np.unique(np.stack([g, lab], axis=1), axis=0, return_counts=True)
+        np.maximum.at(best, pairs[:, 0], counts)
+    return best
+
+
+def score_tracks(tracks: pd.DataFrame, truth: pd.DataFrame, *, match_mm: float = 1.0,
+                 z_weight: float = 0.2) -> TrackScore:
+    """Score found tracks against the true trajectories (definitions: ``docs/tracking.md``).
+
+    Found detections are matched to the truth frame by frame, one to one, by the
+    assignment of least total squared distance among the pairs within ``match_mm`` of
+    the distance that weights depth by ``z_weight`` (depth errors are larger; as
+    :func:`score_particles`).
+
+    Parameters
+    ----------
+    tracks : DataFrame
+        ``particle, frame, x_mm, y_mm, z_mm`` (and ``u_mm_s, v_mm_s, w_mm_s``), as
+        :func:`plenoptrack.track.link` returns.
+    truth : DataFrame
+        ``particle`` (true id), ``frame``, ``x_mm, y_mm, z_mm`` (and the true velocities).
+    match_mm : float
+        Largest weighted distance of a match, mm.
+    z_weight : float
+        Weight of the depth difference in that distance.
+
+    Returns
+    -------
+    TrackScore
+
+    Examples
+    --------
+    >>> import pandas as pd
+    >>> truth = pd.DataFrame({"particle": [0, 0, 0], "frame": [0, 1, 2],
+    ...                       "x_mm": [0.0, 1.0, 2.0], "y_mm": 0.0, "z_mm": 0.0})
+    >>> found = truth.assign(particle=[5, 5, 6])  # the track breaks after frame 1
+    >>> s = score_tracks(found, truth)
+    >>> s.link_precision, s.link_recall, s.purity, round(s.completeness, 3)
+    (1.0, 0.5, 1.0, 0.667)
+    """
+    radius = (match_mm, match_mm, match_mm / z_weight)
+    true_row = _match_frames(tracks, truth, radius)
+    t_pid = truth["particle"].to_numpy(np.int64)
+    t_frame = truth["frame"].to_numpy(np.int64)
+    true_pid = np.where(true_row >= 0, t_pid[np.maximum(true_row, 0)], -1)
+    # next matched truth row of the same particle (the linkable true links)
+    matched_t = np.zeros(len(truth), bool)
+    matched_t[true_row[true_row >= 0]] = True
+    tm = np.flatnonzero(matched_t)
+    tm = tm[np.lexsort((t_frame[tm], t_pid[tm]))]
+    nxt = np.full(len(truth), -1, np.int64)
+    same = t_pid[tm[1:]] == t_pid[tm[:-1]]
+    nxt[tm[:-1][same]] = tm[1:][same]
+    n_true_links = int(same.sum())
+    # found links
+    f_pid = tracks["particle"].to_numpy(np.int64)
+    fo = np.lexsort((tracks["frame"].to_numpy(np.int64), f_pid))
+    link = f_pid[fo[1:]] == f_pid[fo[:-1]]
+    a, b = fo[:-1][link], fo[1:][link]
+    ok = (true_row[a] >= 0) & (true_row[b] >= 0) & (nxt[np.maximum(true_row[a], 0)]
+                                                    == true_row[b])
+    n_found, n_ok = int(link.sum()), int(ok.sum())
+    # purity and completeness
+    _, f_idx = np.unique(f_pid, return_inverse=True)
+    n_tracks = int(f_idx.max()) + 1 if len(f_idx) else 0
+    t_ids, t_idx = np.unique(t_pid, return_inverse=True)
+    t_len = np.bincount(t_idx, minlength=len(t_ids))
+    lab_t = np.where(true_row >= 0, t_idx[np.maximum(true_row, 0)], -1)
+    purity = _dominant(f_idx, lab_t, n_tracks).sum() / max(len(tracks), 1)
+    m = lab_t >= 0
+    best = _dominant(lab_t[m], f_idx[m], len(t_ids))
+    rms = [np.nan] * 3
+    vcols = ["u_mm_s", "v_mm_s", "w_mm_s"]
+    if all(c in tracks.columns for c in vcols) and all(c in truth.columns for c in vcols):
+        fv = tracks[vcols].to_numpy(float)[m]
+        tv = truth[vcols].to_numpy(float)[true_row[m]]
+        good = np.isfinite(fv).all(axis=1) & np.isfinite(tv).all(axis=1)
+        if good.any():
+            rms = [float(v) for v in np.sqrt(np.mean((fv[good] - tv[good]) ** 2, axis=0))]
+    matched = pd.DataFrame({"true_particle": true_pid, "true_row": true_row},
+                           index=tracks.index)
+    return TrackScore(
+        n_true_links=n_true_links, n_found_links=n_found, n_correct_links=n_ok,
+        link_precision=n_ok / n_found if n_found else np.nan,
+        link_recall=n_ok / n_true_links if n_true_links else np.nan,
+        purity=float(purity), completeness=float(best.sum() / max(t_len.sum(), 1)),
+        complete_fraction=float(np.mean(best == t_len)) if len(t_ids) else np.nan,
+        detection_yield=float(m.sum() / max(len(truth), 1)),
+        rms_velocity_mm_s=tuple(rms), n_tracks=n_tracks, n_particles=len(t_ids),
+        matched=matched)

@@ -61,9 +61,18 @@ def compile_cmd(
 
 
 def _register() -> None:
-    from plenoptrack.cli import calibrate, lightfield, locate, mla, simulate, theory
+    from plenoptrack.cli import (
+        analyse,
+        calibrate,
+        lightfield,
+        locate,
+        mla,
+        simulate,
+        theory,
+        track,
+    )
 
-    for module in (theory, simulate, mla, lightfield, calibrate, locate):
+    for module in (theory, simulate, mla, lightfield, calibrate, locate, track, analyse):
         module.register(app)
 
 

@@ -2,10 +2,12 @@
 
 Verbs: ``camera`` (write a rig TOML), ``white`` (flat field + micro-image centres),
 ``dots`` (dot-card target + dot positions), ``particles`` (random spheres + their
-positions). Images are written as unsigned-integer TIFF (16-bit, or 32-bit for a 32-bit
-camera) in counts, indexed ``[row, column]``; truth tables as CSV (or Parquet when the
-name ends in ``.parquet``). Lengths in mm, object positions in the target frame (x with
-columns, y with rows, z away from the camera, from the nominal focal plane).
+positions), ``sequence`` (frames of a moving sphere field + per-frame truth with the true
+particle ids and velocities, :mod:`plenoptrack.simulate.motion`). Images are written as
+unsigned-integer TIFF (16-bit, or 32-bit for a 32-bit camera) in counts, indexed
+``[row, column]``; truth tables as CSV (or Parquet when the name ends in ``.parquet``).
+Lengths in mm, object positions in the target frame (x with columns, y with rows, z away
+from the camera, from the nominal focal plane).
 """
 
 from __future__ import annotations
@@ -48,7 +50,8 @@ def _truth_path(out: Path, truth: Path | None, suffix: str) -> Path:
     return out.with_name(out.stem + suffix + ".csv")
 
 
-def _render_and_write(cam: Camera, scene, out: Path, truth_path: Path, key: str, *, seed: int,
+def _render_and_write(cam: Camera, scene, out: Path, truth_path: Path | None, key: str, *,
+                      seed: int,
                       noise: bool, rays: int, exposure: float, tilt=(0.0, 0.0),
                       shift=(0.0, 0.0, 0.0)) -> None:
     import numpy as np
@@ -57,7 +60,8 @@ def _render_and_write(cam: Camera, scene, out: Path, truth_path: Path, key: str,
     from plenoptrack.simulate import render
 
     check_output(out)
-    check_output(truth_path)
+    if truth_path is not None:
+        check_output(truth_path)
     if out.suffix.lower() not in (".tif", ".tiff"):
         raise PlenoptrackError("output image must be a .tif/.tiff file", out)
     with progress(f"rendering {out.name}", total=cam.sensor.height_px) as advance:
@@ -66,6 +70,11 @@ def _render_and_write(cam: Camera, scene, out: Path, truth_path: Path, key: str,
     dtype = np.uint16 if cam.sensor.bit_depth <= 16 else np.uint32
     img = np.rint(res.image).astype(dtype)
     table = res.truth[key]
+    if truth_path is None:  # the caller writes the truth (simulate sequence)
+        write_tiff(out, img)
+        typer.echo(f"wrote {out} ({img.shape[1]}x{img.shape[0]} px, "
+                   f"{res.meta['seconds']:.1f} s)")
+        return
     # write both or neither: the table first into a temp file, renamed after the image
     with atomic_path(truth_path) as tmp_truth:
         if truth_path.suffix.lower() == ".parquet":
@@ -288,6 +297,173 @@ def particles_cmd(
     _render_and_write(cam, scene, output, _truth_path(output, truth, "_truth"), "spheres",
                       seed=seed, noise=not no_noise, rays=rays_per_pixel, exposure=exposure,
                       tilt=tilt_deg, shift=shift_mm)
+
+
+#: library parameter -> ``simulate sequence`` option (errors are printed with the option)
+SEQUENCE_OPTION_OF = {
+    name: name for name in (
+        "frames", "dt_s", "t0_s", "velocity_mm_s", "rate_deg_s", "axis", "centre_mm",
+        "impact_mm", "slope_per_s", "offset_mm_s", "radius_mm", "elevation_deg",
+        "diameter_mm", "gravity_axis", "gravity_mm_s2", "drop_diameter_mm",
+        "drop_speed_mm_s", "t_ref_s", "n")} | {"z_lim_mm": "z_lim",
+                                                "min_separation_mm": "min_separation_mm"}
+
+_SPLASH_DEFAULT = "default: as plenoptrack.simulate.Splash.random"
+Vec3 = tuple[float, float, float]
+
+
+def _sequence_motion(cam: Camera, motion: str, *, n: int, diameter_mm, z_lim, xy_fill,
+                     min_separation_mm, seed, velocity_mm_s, rate_deg_s, axis, centre_mm,
+                     splash: dict, t_ref_s: float):
+    """The motion object of ``simulate sequence`` (spheres drawn at t = 0)."""
+    from plenoptrack.simulate import Rig, Rotation, Splash, Translation, random_spheres
+
+    if motion == "splash":
+        kw = {k: v for k, v in splash.items() if v is not None}
+        return Splash.random(n, diameter_mm=tuple(diameter_mm), t_ref_s=t_ref_s,
+                             min_separation_mm=min_separation_mm, seed=seed, **kw)
+    if not 0 < xy_fill <= 2:
+        raise PlenoptrackError(f"--xy-fill must be in (0, 2], got {xy_fill}")
+    if z_lim[1] < z_lim[0]:
+        raise PlenoptrackError(f"--z-lim must be min max, got {z_lim}")
+    hw, hh = Rig.from_camera(cam).field_of_view_mm(0.0)
+    vol = ((-hw * xy_fill, hw * xy_fill), (-hh * xy_fill, hh * xy_fill), tuple(z_lim))
+    spheres = random_spheres(n, vol, tuple(diameter_mm), seed=seed,
+                             min_separation=min_separation_mm)
+    if motion == "translate":
+        return Translation(spheres, velocity_mm_s)
+    return Rotation(spheres, rate_deg_s, axis=axis, centre_mm=centre_mm)
+
+
+@sim_app.command("sequence")
+def sequence_cmd(
+    camera: CameraOpt,
+    out_dir: Annotated[Path, typer.Option(
+        "--out-dir", "-o", help="Folder for frame_NNNN.tif, truth.csv and frames.csv.")],
+    dt_s: Annotated[float, typer.Option(help="Time between frames, s.")],
+    motion: Annotated[str, typer.Option(help="translate, rotate or splash.")] = "translate",
+    frames: Annotated[int, typer.Option(help="Number of frames.")] = 10,
+    t0_s: Annotated[float, typer.Option(
+        help="Time of frame 0, s (splash: after the impact; negative shows the falling "
+        "drop).")] = 0.0,
+    n: Annotated[int, typer.Option("-n", "--n", help="Number of spheres (splash: secondary "
+                                   "droplets).")] = 40,
+    diameter_mm: Annotated[tuple[float, float], typer.Option(
+        help="Diameter range min max, mm.")] = (0.5, 1.0),
+    z_lim: Annotated[tuple[float, float], typer.Option(
+        help="Depth range, mm: spheres are drawn in it (translate, rotate) and only spheres "
+        "in it are rendered.")] = (-10.0, 10.0),
+    xy_fill: Annotated[float, typer.Option(
+        help="translate, rotate: fraction of the field of view (at z=0) the centres are "
+        "drawn in.")] = 0.9,
+    min_separation_mm: Annotated[float, typer.Option(
+        help="Smallest surface gap at t = 0 (splash: at --t-ref-s), mm.")] = 0.0,
+    velocity_mm_s: Annotated[tuple[float, float, float], typer.Option(
+        help="translate: velocity u v w, mm/s.")] = (0.0, 0.0, 0.0),
+    rate_deg_s: Annotated[float, typer.Option(
+        help="rotate: angular rate, deg/s (right-handed about --axis).")] = 0.0,
+    axis: Annotated[tuple[float, float, float], typer.Option(
+        help="rotate: axis direction.")] = (0.0, 0.0, 1.0),
+    centre_mm: Annotated[tuple[float, float, float], typer.Option(
+        help="rotate: a point of the axis, mm.")] = (0.0, 0.0, 0.0),
+    impact_mm: Annotated[Vec3 | None, typer.Option(
+        help=f"splash: impact point x y z, mm ({_SPLASH_DEFAULT}: 0 0 0).")] = None,
+    slope_per_s: Annotated[float | None, typer.Option(
+        help=f"splash: slope a of the radial law u_r = a r + b, 1/s ({_SPLASH_DEFAULT}).")]
+    = None,
+    offset_mm_s: Annotated[float | None, typer.Option(
+        help=f"splash: offset b of the radial law, mm/s ({_SPLASH_DEFAULT}).")] = None,
+    radius_mm: Annotated[tuple[float, float] | None, typer.Option(
+        help=f"splash: droplet distance range from the impact at --t-ref-s, mm "
+        f"({_SPLASH_DEFAULT}).")] = None,
+    elevation_deg: Annotated[tuple[float, float] | None, typer.Option(
+        help=f"splash: droplet elevation range above the surface, deg ({_SPLASH_DEFAULT})."
+    )] = None,
+    gravity_axis: Annotated[str, typer.Option(
+        help="splash: direction of gravity, +x -x +y -y +z -z (+y: down the image).")]
+    = "+y",
+    gravity_mm_s2: Annotated[float, typer.Option(
+        help="splash: gravity, mm/s^2 (0: none).")] = 9806.65,
+    drop_diameter_mm: Annotated[float | None, typer.Option(
+        help=f"splash: impacting drop diameter d0, mm ({_SPLASH_DEFAULT}).")] = None,
+    drop_speed_mm_s: Annotated[float | None, typer.Option(
+        help=f"splash: impacting drop speed V0 at impact, mm/s ({_SPLASH_DEFAULT}).")]
+    = None,
+    t_ref_s: Annotated[float | None, typer.Option(
+        help="splash: time after impact at which the droplets follow the radial law, s "
+        "(default: the first frame at or after the impact).")] = None,
+    bright: Annotated[bool, typer.Option(
+        "--bright", help="Bright particles on black (default: backlit shadows).")] = False,
+    tilt_deg: TiltOpt = (0.0, 0.0),
+    shift_mm: ShiftOpt = (0.0, 0.0, 0.0),
+    seed: SeedOpt = 0,
+    no_noise: NoNoiseOpt = False,
+    rays_per_pixel: RaysOpt = 64,
+    exposure: ExposureOpt = 0.7,
+) -> None:
+    """Frames of a moving sphere field (translate, rotate, splash) with truth.
+
+    Writes OUT_DIR/frame_0000.tif ..., OUT_DIR/frames.csv (file,frame,t_s) and
+    OUT_DIR/truth.csv (particle,frame,t_s,x_mm,y_mm,z_mm,diameter_mm,u_mm_s,v_mm_s,w_mm_s,
+    kind; particle is the true id). A sphere whose centre is out of the field of view
+    (its centre-view image off the sensor) or out of --z-lim in a frame is not rendered
+    in that frame and has no truth row there; it keeps its id if it comes back.
+    Frame k is rendered with noise seed --seed + k.
+    """
+    import pandas as pd
+
+    from plenoptrack.io import write_table
+    from plenoptrack.simulate import (
+        MOTIONS,
+        SphereField,
+        gravity_vector,
+        in_view,
+        sequence_truth,
+    )
+
+    if motion not in MOTIONS:
+        raise PlenoptrackError(f"--motion must be one of {', '.join(MOTIONS)}, got {motion!r}")
+    if not out_dir.is_dir():
+        if out_dir.exists():
+            raise PlenoptrackError("output path exists and is not a folder", out_dir)
+        check_output(out_dir)  # its parent must exist
+        out_dir.mkdir()
+    cam = _load(camera)
+    if t_ref_s is None:
+        t_ref_s = t0_s + max(0, math.ceil(round(-t0_s / dt_s, 9))) * dt_s if dt_s > 0 \
+            else 0.0
+    try:
+        splash = {"impact_mm": impact_mm, "slope_per_s": slope_per_s,
+                  "offset_mm_s": offset_mm_s, "radius_mm": radius_mm,
+                  "elevation_deg": elevation_deg, "drop_diameter_mm": drop_diameter_mm,
+                  "drop_speed_mm_s": drop_speed_mm_s,
+                  "gravity_mm_s2": tuple(gravity_vector(gravity_axis, gravity_mm_s2))}
+        mot = _sequence_motion(cam, motion, n=n, diameter_mm=diameter_mm, z_lim=z_lim,
+                               xy_fill=xy_fill, min_separation_mm=min_separation_mm,
+                               seed=seed, velocity_mm_s=velocity_mm_s, rate_deg_s=rate_deg_s,
+                               axis=axis, centre_mm=centre_mm, splash=splash,
+                               t_ref_s=t_ref_s)
+        truth = sequence_truth(mot, frames, dt_s, t0_s=t0_s)
+        truth = truth[in_view(truth, cam, z_lim_mm=z_lim, tilt_deg=tilt_deg,
+                              translation_mm=shift_mm)].reset_index(drop=True)
+    except PlenoptrackError as exc:
+        from plenoptrack.cli.common import cli_error
+
+        raise cli_error(exc, None, SEQUENCE_OPTION_OF) from None
+    rows = []
+    for k in range(frames):
+        name = f"frame_{k:04d}.tif"
+        here = truth[truth["frame"] == k]
+        scene = SphereField(here[["x_mm", "y_mm", "z_mm", "diameter_mm"]].reset_index(
+            drop=True), backlit=not bright)
+        _render_and_write(cam, scene, out_dir / name, None, "spheres", seed=seed + k,
+                          noise=not no_noise, rays=rays_per_pixel, exposure=exposure,
+                          tilt=tilt_deg, shift=shift_mm)
+        rows.append((name, k, round(t0_s + k * dt_s, 12)))
+    write_table(out_dir / "truth.csv", truth)
+    write_table(out_dir / "frames.csv", pd.DataFrame(rows, columns=["file", "frame", "t_s"]))
+    typer.echo(f"{frames} frames, {truth['particle'].nunique()} particles, {len(truth)} truth "
+               f"rows -> {out_dir}")
 
 
 def register(app: typer.Typer) -> None:

@@ -22,6 +22,16 @@ pipeline on simulated images and scoring it against the truth is
 """
 
 from plenoptrack.simulate.geometry import Pose, Rig, ideal_grid, micro_image_centres
+from plenoptrack.simulate.motion import (
+    MOTIONS,
+    TRUTH_COLUMNS,
+    Rotation,
+    Splash,
+    Translation,
+    gravity_vector,
+    in_view,
+    sequence_truth,
+)
 from plenoptrack.simulate.presets import seed_camera, small_camera
 from plenoptrack.simulate.render import SimResult, render, render_radiance
 from plenoptrack.simulate.scenes import (
@@ -34,19 +44,27 @@ from plenoptrack.simulate.scenes import (
 )
 
 __all__ = [
+    "MOTIONS",
+    "TRUTH_COLUMNS",
     "DotCard",
     "DotSurface",
     "PointSource",
     "Pose",
     "Rig",
+    "Rotation",
     "SimResult",
     "SphereField",
+    "Splash",
+    "Translation",
     "White",
+    "gravity_vector",
     "ideal_grid",
+    "in_view",
     "micro_image_centres",
     "random_spheres",
     "render",
     "render_radiance",
     "seed_camera",
+    "sequence_truth",
     "small_camera",
 ]
