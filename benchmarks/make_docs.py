@@ -25,7 +25,8 @@ OUT = HERE.parent / "docs" / "benchmarks.md"
 #: Benchmark names in the order of their sections.
 ORDER = ("startup", "mla", "simulate", "lightfield", "calibration", "stack", "focus", "locate",
          "locate_speed",
-         "locate_rigs", "segment_cluster", "shape", "letters_refocus", "track")
+         "locate_rigs", "segment_cluster", "shape", "letters_refocus", "track",
+         "batch")
 
 
 def _cell(v) -> str:

@@ -63,16 +63,19 @@ def compile_cmd(
 def _register() -> None:
     from plenoptrack.cli import (
         analyse,
+        batch,
         calibrate,
         lightfield,
         locate,
         mla,
+        report,
         simulate,
         theory,
         track,
     )
 
-    for module in (theory, simulate, mla, lightfield, calibrate, locate, track, analyse):
+    for module in (theory, simulate, mla, lightfield, calibrate, locate, track, analyse,
+                   batch, report):
         module.register(app)
 
 
