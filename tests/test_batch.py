@@ -329,3 +329,15 @@ def test_the_report_of_a_batch_shows_its_counts(data, clean, tmp_path, capsys):
     assert f"<b>{n}</b><span>particles</span>" in text
     assert f"{n} particles in {N_FRAMES - 1} of {N_FRAMES} frames; 1 frames failed" in text
     assert "frames/frame_03.tif" in text and "truncated or corrupt" in text
+
+
+def test_track_reads_a_batch_folder_as_one_sequence(clean):
+    """``plenoptrack track OUTDIR`` links the batch's particles as one table (its frames),
+    the same tracks as from the table read back."""
+    from plenoptrack.track import link
+
+    radii = (1.0, 1.0, 5.0)
+    a = link(clean["out"], dt_s=0.01, search_range_mm=radii)
+    b = link(clean["particles"], dt_s=0.01, search_range_mm=radii)
+    assert len(a) == len(clean["particles"])
+    assert a.equals(b)

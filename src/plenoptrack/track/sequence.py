@@ -8,7 +8,9 @@ A sequence is given as
   list of files. Files whose tables all have a ``frame`` column are parts of one table
   and are concatenated (a batch's output); files without one are one frame each, in the
   order given (a folder's files in natural order of their names: ``f2`` before ``f10``).
-  A mixture is refused.
+  A mixture is refused. The output folder of ``plenoptrack batch`` (its
+  ``manifest.json`` and ``particles/`` parts) is read as one table
+  (:func:`plenoptrack.batch.read_particles`).
 
 Every table needs ``x_mm, y_mm, z_mm`` (the locate outputs, ``docs/calibration-and-
 location.md``); other columns are carried along. Frame times are ``frame * dt_s``
@@ -87,6 +89,10 @@ def _expand(frames: Any) -> list[tuple[pd.DataFrame, str | None]]:
     if _is_path(frames):
         path = Path(frames)
         if path.is_dir():
+            if (path / "manifest.json").is_file() and (path / "particles").is_dir():
+                from plenoptrack.batch import read_particles  # a batch's output folder
+
+                return [(read_particles(path), str(path))]
             files = sorted((p for p in path.iterdir()
                             if p.suffix.lower() in _TABLE_SUFFIXES and p.is_file()
                             and not p.name.startswith(".")), key=_natural_key)
