@@ -6,7 +6,9 @@ and 40 spheres). For each: the views are made once (not timed), then
 :func:`plenoptrack.calibration.iter_object_planes` refocuses ``--planes`` planes over
 Z = -8 .. 8 mm one at a time onto the default grid (the calibrated field at one view
 pixel); printed and saved: seconds per plane (the first call, which loads the compiled
-kernel, apart), the projection of the 200-plane stack of issue 12, the grid, and the
+kernel, apart; the first plane of the timed stack, which also interpolates the read
+positions of the calibration in Z for the whole stack, apart), the projection of the
+200-plane stack of issue 12 (first plane + 199 median planes), the grid, and the
 process's peak memory (the stack is streamed: one plane is held at a time).
 
 Usage::
@@ -51,10 +53,12 @@ def _measure(name: str, small: bool, n_planes: int) -> dict:
         now = time.perf_counter()
         times.append(now - t)
         t = now
+    rest = times[1:] or times
     return {"rig": name, "views": list(views.images.shape), "grid": [g.n_rows, g.n_cols],
             "step_mm": g.step_mm, "planes": n_planes, "first_call_s": first,
-            "per_plane_s": times, "median_s": float(np.median(times)),
-            "fastest_s": float(np.min(times)),
+            "first_plane_s": times[0], "per_plane_s": times,
+            "median_s": float(np.median(rest)), "fastest_s": float(np.min(rest)),
+            "planes_200_s": times[0] + 199 * float(np.median(rest)),
             "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
@@ -74,18 +78,23 @@ def main() -> None:
         label = "1600 x 1064, 40 spheres" if small else "6600 x 4400, 500 spheres"
         rows.append([label, f"{m['views'][1]} x {m['views'][2]}",
                      f"{m['grid'][0]} x {m['grid'][1]}", round(m["step_mm"], 4),
-                     round(m["median_s"], 3), round(m["fastest_s"], 3),
-                     round(200 * m["median_s"], 1), round(m["peak_rss_mb"])])
+                     round(m["first_plane_s"], 3), round(m["median_s"], 3),
+                     round(m["fastest_s"], 3), round(m["planes_200_s"], 1),
+                     round(m["peak_rss_mb"])])
         print(f"{label}: views {m['views']}, grid {m['grid']} at {m['step_mm']:.4f} mm; "
-              f"{m['median_s']:.3f} s/plane (fastest {m['fastest_s']:.3f}, first call "
-              f"{m['first_call_s']:.2f} s); 200 planes ~ {200 * m['median_s']:.0f} s; "
-              f"peak RSS {m['peak_rss_mb']:.0f} MB", flush=True)
+              f"first plane {m['first_plane_s']:.3f} s, then {m['median_s']:.3f} s/plane "
+              f"(fastest {m['fastest_s']:.3f}; first call {m['first_call_s']:.2f} s); 200 "
+              f"planes ~ {m['planes_200_s']:.0f} s; peak RSS {m['peak_rss_mb']:.0f} MB",
+              flush=True)
     from _results import save, table
 
-    cols = ["frame", "views_px", "grid_px", "step_mm", "median_s_per_plane",
-            "fastest_s_per_plane", "200_planes_s", "peak_rss_mb"]
+    cols = ["frame", "views_px", "grid_px", "step_mm", "first_plane_s",
+            "median_s_per_plane", "fastest_s_per_plane", "200_planes_s", "peak_rss_mb"]
     notes = [f"{a.planes} planes over Z = -8 .. 8 mm (target frame), streamed; the views "
              "made once beforehand (not timed); 97 views; default grid and nodes (16 px)",
+             "first plane: with the interpolation of the calibration's read positions in Z "
+             "for the whole stack (the calibration projected at a few depths); the median "
+             "and fastest over the other planes; 200 planes = first + 199 x median",
              "issue 12 target: a 200-plane stack of a 6600 x 4400 frame plus detection in "
              "<= 60 s and <= 2 GB"]
     out = save("stack", title="Calibrated focal stacks on the target-frame grid",

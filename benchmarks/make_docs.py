@@ -23,10 +23,10 @@ HERE = Path(__file__).resolve().parent
 OUT = HERE.parent / "docs" / "benchmarks.md"
 
 #: Benchmark names in the order of their sections.
-ORDER = ("startup", "mla", "simulate", "lightfield", "calibration", "stack", "focus", "locate",
+ORDER = ("startup", "mla", "simulate", "lightfield", "calibration", "stack", "focus",
+         "focus_full", "locate",
          "locate_speed",
-         "locate_rigs", "segment_cluster", "shape", "letters_refocus", "track",
-         "batch")
+         "locate_rigs", "segment_cluster", "shape", "letters_refocus", "track", "batch")
 
 
 def _cell(v) -> str:

@@ -155,3 +155,149 @@ def test_bad_requests(rig, scene):
     no_optics = replace(views, camera=None, grid=replace(views.grid, camera=None))
     with pytest.raises(PlenoptrackError, match="optics"):
         next(iter_object_planes(no_optics, rig.calibration, [0.0]))
+
+
+# ---- the compiled plane, the read positions interpolated in Z, the focus kernels
+
+
+def _reference_plane(images, weights, node_col, node_row, node_px, min_den, shape):
+    """NumPy reference of ``object_plane_kernel``: read positions bilinear in the node
+    lattice, each view read bilinearly from its valid samples (by their weights)."""
+    n_v, n_h, n_w = images.shape
+    n_nr, n_nc = node_col.shape[1:]
+    rr, cc = np.meshgrid(np.arange(shape[0]), np.arange(shape[1]), indexing="ij")
+    gr, gc = rr / node_px, cc / node_px
+    i0 = np.minimum(gr.astype(int), n_nr - 2)
+    j0 = np.minimum(gc.astype(int), n_nc - 2)
+    fr, fc = gr - i0, gc - j0
+    num = np.zeros(shape)
+    den = np.zeros(shape)
+    for m in range(n_v):
+        if weights[m] == 0:
+            continue
+        x, y = ((1 - fr) * ((1 - fc) * a[m, i0, j0] + fc * a[m, i0, j0 + 1])
+                + fr * ((1 - fc) * a[m, i0 + 1, j0] + fc * a[m, i0 + 1, j0 + 1])
+                for a in (node_col, node_row))
+        inside = (x >= 0) & (x <= n_w - 1) & (y >= 0) & (y <= n_h - 1)
+        x0 = np.clip(np.floor(x), 0, n_w - 2).astype(int)
+        y0 = np.clip(np.floor(y), 0, n_h - 2).astype(int)
+        fx, fy = x - x0, y - y0
+        for dy, dx, wt in ((0, 0, (1 - fx) * (1 - fy)), (0, 1, fx * (1 - fy)),
+                           (1, 0, (1 - fx) * fy), (1, 1, fx * fy)):
+            val = images[m, y0 + dy, x0 + dx]
+            ok = inside & np.isfinite(val)
+            num += np.where(ok, weights[m] * wt * np.where(ok, val, 0.0), 0.0)
+            den += np.where(ok, weights[m] * wt, 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where((den >= min_den) & (den > 0), num / den, np.nan)
+
+
+def test_plane_kernel_matches_a_numpy_reference():
+    """Invalid samples, reads across and beyond the views' borders, a view of weight 0
+    (all NaN: never read), node intervals that do not divide the grid."""
+    from plenoptrack.calibration._stack_kernels import object_plane_kernel
+
+    rng = np.random.default_rng(4)
+    n_v, n_h, n_w, shape, npx = 6, 40, 50, (37, 53), 4
+    images = rng.uniform(0.2, 1.0, (n_v, n_h, n_w)).astype(np.float32)
+    images[rng.random(images.shape) < 0.03] = np.nan
+    images[:, :3, :] = np.nan  # an invalid border band
+    images[2] = np.nan
+    weights = np.array([1.0, 0.5, 0.0, 1.0, 2.0, 1.0])
+    n_nr, n_nc = (shape[0] - 2) // npx + 2, (shape[1] - 2) // npx + 2
+    ii, jj = np.meshgrid(np.arange(n_nr) * npx, np.arange(n_nc) * npx, indexing="ij")
+    shift = rng.uniform(-4, 4, (n_v, 2))
+    node_col = 0.97 * jj[None] + 0.02 * ii[None] + shift[:, :1, None] - 1.5 \
+        + 0.3 * np.sin(ii / 9.0)[None]
+    node_row = 1.02 * ii[None] - 0.03 * jj[None] + shift[:, 1:, None] + 0.5
+    node_col, node_row = (np.ascontiguousarray(a) for a in (node_col, node_row))
+    out = np.empty(shape, dtype=np.float32)
+    object_plane_kernel(images, weights, node_col, node_row, float(npx), 0.6, out)
+    ref = _reference_plane(images.astype(float), weights, node_col, node_row, npx, 0.6,
+                           shape)
+    assert np.array_equal(np.isnan(out), np.isnan(ref))
+    assert 0.02 < np.isnan(ref).mean() < 0.5  # both cases are exercised
+    np.testing.assert_allclose(out[np.isfinite(ref)], ref[np.isfinite(ref)], rtol=2e-6)
+
+
+def test_read_positions_interpolated_in_z():
+    """A polynomial in Z is interpolated at its degree (to rounding), a smooth
+    non-polynomial one to Z_TOL_PX, and the interpolation is refused where it does not
+    pay (few planes) or cannot reach the tolerance (a kink)."""
+    from plenoptrack.calibration.stack import Z_TOL_PX, _z_interpolation
+
+    rng = np.random.default_rng(2)
+    coef = rng.normal(size=(4, 2, 3, 5, 6)) * 50.0
+    calls = []
+
+    def cubic(z):
+        calls.append(z)
+        return sum(c * (z / 8.0) ** k for k, c in enumerate(coef))
+
+    zs = np.linspace(-8.0, 8.0, 200)
+    f = _z_interpolation(cubic, zs, 3)
+    assert f is not None and len(calls) == 4 + 3  # the 4 nodes of degree 3, 3 checks
+    assert max(np.abs(f(z) - cubic(z)).max() for z in zs[::7]) < 1e-9
+    assert _z_interpolation(cubic, zs[:7], 3) is None  # 4 nodes + 3 checks: no gain
+
+    def lens(z):  # the thin-lens form: 1 / (distance)
+        return coef[0] + 400.0 / (90.0 + z) * coef[1]
+
+    f = _z_interpolation(lens, zs, None)
+    assert f is not None
+    assert max(np.abs(f(z) - lens(z)).max() for z in zs) <= Z_TOL_PX
+
+    def kink(z):
+        return coef[0] + np.abs(z - 1.234) * coef[1]
+
+    assert _z_interpolation(kink, zs, None) is None
+
+
+def test_many_planes_are_the_single_planes(rig, scene):
+    """A stack of many planes (read positions interpolated in Z) gives each plane as it
+    is made alone (projected through the calibration), within 1e-6 of the image range."""
+    _, views, st = scene
+    for k in (0, 17, 40, len(ZS) - 1):
+        (_, alone), = iter_object_planes(views, rig.calibration, ZS[k:k + 1], grid=st.grid)
+        a, b = alone[np.isfinite(alone)], st.images[k][np.isfinite(alone)]
+        assert np.array_equal(np.isnan(alone), np.isnan(st.images[k]))
+        assert np.abs(a - b).max() <= 1e-6 * (a.max() - a.min())
+
+
+def _reference_tenengrad(plane):
+    """The Tenengrad through scipy.ndimage: Sobel of the zero-filled plane, zeroed where
+    the 3 x 3 neighbourhood (or the border) holds an invalid pixel."""
+    valid = np.isfinite(plane)
+    filled = np.where(valid, plane, 0.0).astype(np.float64)
+    gx, gy = ndimage.sobel(filled, 1), ndimage.sobel(filled, 0)
+    ok = ndimage.minimum_filter(valid, size=3, mode="constant", cval=False)
+    return np.where(ok, gx * gx + gy * gy, 0.0)
+
+
+@pytest.mark.parametrize("dark", [True, False])
+def test_focus_plane_update_matches_numpy(dark):
+    """The fused pass of depth from focus: each plane's Tenengrad (scipy's Sobel) and the
+    running minimum (maximum) projection with the plane of its extreme."""
+    from plenoptrack.locate import _focus_kernels
+    from plenoptrack.locate.focus import tenengrad
+
+    rng = np.random.default_rng(6)
+    planes = rng.normal(1.0, 0.3, (5, 30, 41)).astype(np.float32)
+    planes[rng.random(planes.shape) < 0.02] = np.nan
+    planes[:, :, 0] = np.inf
+    proj = np.full((30, 41), np.inf if dark else -np.inf)
+    depth = np.zeros((30, 41), dtype=np.int32)
+    sharp = np.empty(planes.shape, dtype=np.float32)
+    for k, p in enumerate(planes):
+        _focus_kernels.stack_plane_update(p, k, dark, proj, depth, sharp[k])
+        ref = _reference_tenengrad(p)
+        np.testing.assert_allclose(sharp[k], ref, rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(tenengrad(p), ref, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(tenengrad(p.astype(float)), ref, rtol=1e-12, atol=1e-12)
+    with np.errstate(invalid="ignore"):
+        filled = np.where(np.isnan(planes), np.inf if dark else -np.inf, planes)
+        want = filled.min(axis=0) if dark else filled.max(axis=0)
+        want_k = np.argmin(filled, axis=0) if dark else np.argmax(filled, axis=0)
+    np.testing.assert_array_equal(proj, want)
+    hit = np.isfinite(want) & ~np.isinf(planes).all(axis=0)
+    np.testing.assert_array_equal(depth[hit], want_k[hit])

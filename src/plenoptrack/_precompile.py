@@ -52,6 +52,7 @@ CALLEES: frozenset[str] = frozenset({
     "plenoptrack.locate._cluster_kernels:pairwise_sum",
     "plenoptrack.locate._cluster_kernels:sq_dist",
     "plenoptrack.locate._deblend_kernels:clamp1",
+    "plenoptrack.locate._focus_kernels:tenengrad_at",
     "plenoptrack.locate._deblend_kernels:normal",
     "plenoptrack.locate._deblend_kernels:pixel",
     "plenoptrack._shared._background_kernels:flatten_view",
@@ -100,6 +101,13 @@ def _table() -> dict[str, list[tuple[Any, ...]]]:
         ],
         "plenoptrack.calibration._stack_kernels:object_plane_kernel": [
             (A(f4, 3), A(f8, 1), A(f8, 3), A(f8, 3), f8, f8, A(f4, 2)),
+        ],
+        # locate --method focus: the Tenengrad and projection of each plane
+        "plenoptrack.locate._focus_kernels:stack_plane_update": [
+            (A(f4, 2), i8, b1, A(f8, 2), A(i4, 2), A(f4, 2)),
+        ],
+        "plenoptrack.locate._focus_kernels:tenengrad_kernel": [
+            (A(f4, 2), A(f8, 2)), (A(f8, 2), A(f8, 2)),
         ],
         "plenoptrack._shared._threshold_kernels:otsu_counts": [(A(i8, 1), A(f8, 1)),
                                                                 (A(i8, 1), A(f4, 1))],

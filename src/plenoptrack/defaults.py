@@ -22,3 +22,9 @@ SIZE_METHODS = ("contrast", "otsu")
 #: Particle-location methods (``locate --method``), the default first: perspective shifts
 #: (Hall (2019) Chapter V) and depth from focus (Chapter IV).
 LOCATE_METHODS = ("perspective", "focus")
+
+#: Focal stacks of depth from focus (``locate --method focus --stack``), the default
+#: first: planes of the target frame refocused through the calibration, and thin-lens
+#: (alpha) planes dewarped afterwards through a VDW or thin-lens calibration, as Hall
+#: (2019) Chapter IV did.
+FOCUS_STACKS = ("calibrated", "thinlens")

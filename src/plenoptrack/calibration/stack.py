@@ -13,7 +13,13 @@ of the exact ones over the whole field of the distorted (k1 = 0.05) 6600 x 4400 
 benchmark rig, 0.005 px with 8).
 
 The planes are made one at a time (:func:`iter_object_planes`), so a stack of hundreds of
-planes is never held unless asked (:func:`object_focal_stack`).
+planes is never held unless asked (:func:`object_focal_stack`). For a stack of many planes
+the read positions of the nodes are not projected through the calibration plane by plane
+but interpolated in ``Z`` (:data:`Z_TOL_PX`): a DLFC is a polynomial of its order in
+``Z``, so its order + 1 depths give every plane's positions to rounding (the planes are
+those of the plane-by-plane projection within 1e-7 of the image range on the 29 MP
+benchmark rig); a thin-lens or VDW calibration takes the lowest degree that meets the
+tolerance, or is projected plane by plane where none does.
 
 References
 ----------
@@ -33,7 +39,7 @@ from plenoptrack.calibration import _stack_kernels as kernels
 from plenoptrack.calibration.file import model_of
 from plenoptrack.errors import ParameterError, PlenoptrackError
 
-__all__ = ["DEFAULT_NODE_PX", "ObjectGrid", "ObjectStack", "iter_object_planes",
+__all__ = ["DEFAULT_NODE_PX", "Z_TOL_PX", "ObjectGrid", "ObjectStack", "iter_object_planes",
            "object_focal_stack", "object_grid"]
 
 #: Output pixels between the nodes at which the calibration is evaluated.
@@ -182,14 +188,23 @@ def iter_object_planes(views, calibration, z_mm, *, grid: ObjectGrid | None = No
     p_all[:, 0] = np.tile(xn.ravel(), n_v)
     p_all[:, 1] = np.tile(yn.ravel(), n_v)
     uv_all = np.repeat(uv, xn.size, axis=0)
-    for z in zs:
+
+    def read_positions(z: float) -> np.ndarray:
+        """(2, V, NR, NC): view column and row at which every view sees every node."""
         p_all[:, 2] = z
-        st = model.project(p_all, uv_all).reshape(n_v, *xn.shape, 2)
-        node_col = np.ascontiguousarray((st[..., 0] - s0) / step)
-        node_row = np.ascontiguousarray((st[..., 1] - t0) / step)
+        st = model.project(p_all, uv_all)
+        pos = np.empty((2, n_v * xn.size))
+        pos[0] = (st[:, 0] - s0) / step
+        pos[1] = (st[:, 1] - t0) / step
+        return pos.reshape(2, n_v, *xn.shape)
+
+    # a DLFC is a polynomial of its order in Z: that degree interpolates it exactly
+    in_z = _z_interpolation(read_positions, zs,
+                            model.order if model.method == "dlfc" else None)
+    for z in zs:
+        pos = read_positions(z) if in_z is None else in_z(z)
         out = np.empty(g.shape, dtype=np.float32)
-        kernels.object_plane_kernel(imgs, w, node_col, node_row, float(npx), frac * total,
-                                    out)
+        kernels.object_plane_kernel(imgs, w, pos[0], pos[1], float(npx), frac * total, out)
         yield float(z), out
 
 
@@ -219,3 +234,60 @@ def object_focal_stack(views, calibration, z_mm, *, grid: ObjectGrid | None = No
                                                     node_px=node_px)):
         images[i] = img
     return ObjectStack(images=images, z_mm=zs, grid=g)
+
+
+#: Largest error, view px, of the read positions interpolated in Z (:func:`_z_interpolation`).
+Z_TOL_PX = 1e-4
+#: Degrees of the interpolating polynomial in Z that are tried, lowest first.
+_Z_DEGREES = (3, 4, 6, 8, 12)
+#: Depths between the interpolation nodes at which each degree is checked.
+_Z_CHECKS = 3
+
+
+def _z_interpolation(read_positions, zs: np.ndarray, order: int | None):
+    """The read positions of the nodes as a polynomial in Z, or None where that does
+    not pay or is not exact enough.
+
+    The calibration maps a node and a view to the microlens plane smoothly in ``Z`` (a
+    DLFC of order ``n`` is a polynomial of degree ``<= n`` in ``Z``): the positions at
+    ``d + 1`` Chebyshev depths over the stack's range determine the interpolating
+    polynomial of degree ``d``, evaluated per plane by the barycentric formula. A degree
+    is taken when, at :data:`_Z_CHECKS` depths between the interpolation depths (where
+    its error is largest), it is within a quarter of :data:`Z_TOL_PX` view pixels of the
+    calibration for every node and view; otherwise the next of :data:`_Z_DEGREES`,
+    starting from the model's polynomial ``order`` when it has one. None (every plane
+    projected) when the stack has too few planes for it to pay, or a position is not
+    finite.
+    """
+    n = len(zs)
+    lo, hi = float(zs.min()), float(zs.max())
+    if not hi > lo:
+        return None
+    degrees = [d for d in _Z_DEGREES if order is None or d >= min(int(order), _Z_DEGREES[-1])]
+    for d in degrees:
+        if d + 1 + _Z_CHECKS >= n:
+            return None
+        j = np.arange(d + 1)
+        xj = np.cos(np.pi * j / d)  # Chebyshev points of the second kind, 1 .. -1
+        wj = np.where(j % 2 == 0, 1.0, -1.0)
+        wj[[0, -1]] *= 0.5
+        samples = np.stack([read_positions(lo + (hi - lo) * (x + 1.0) / 2.0) for x in xj])
+        if not np.isfinite(samples).all():
+            return None
+
+        def interp(z: float, xj=xj, wj=wj, samples=samples) -> np.ndarray:
+            x = (2.0 * z - lo - hi) / (hi - lo)
+            diff = x - xj
+            hit = np.flatnonzero(diff == 0.0)
+            if hit.size:
+                return samples[hit[0]]
+            lj = wj / diff
+            return np.tensordot(lj / lj.sum(), samples, axes=1)
+
+        mids = (xj[:-1] + xj[1:]) / 2.0
+        picks = sorted({0, d // 2, d - 1})[:_Z_CHECKS]
+        zc = [lo + (hi - lo) * (mids[i] + 1.0) / 2.0 for i in picks]
+        # a quarter of the tolerance there: the error elsewhere stays below it
+        if all(np.max(np.abs(interp(z) - read_positions(z))) <= Z_TOL_PX / 4 for z in zc):
+            return interp
+    return None

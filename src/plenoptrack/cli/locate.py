@@ -39,7 +39,8 @@ OPTION_OF = {
 #: samples1d and radii_mm share the options of LocateParams.
 FOCUS_OPTION_OF = {"dz_mm": "dz", "tile_px": "tile", "threshold_sigma": "threshold_sigma",
                    "min_contrast": "min_contrast", "supersample": "supersample",
-                   "z_lim_mm": "z_lim", "samples1d": "samples1d", "radii_mm": "radii"}
+                   "stack": "stack", "z_lim_mm": "z_lim", "samples1d": "samples1d",
+                   "radii_mm": "radii"}
 
 _D = LocateParams()  # the defaults
 _F = FocusParams()
@@ -109,12 +110,16 @@ def locate_cmd(
         help="... and at least this fraction of it below.")] = _F.min_contrast,
     supersample: Annotated[int, typer.Option(
         help="--method focus: stack pixels per view pixel.")] = _F.supersample,
+    stack: Annotated[str, typer.Option(
+        help="--method focus: calibrated (target-frame planes through the calibration) or "
+        "thinlens (alpha planes, then dewarped: a vdw or thinlens calibration).")] = _F.stack,
 ) -> None:
     """Locate particles in 3D: position, in-plane size and shape, confidence.
 
     --method perspective (default): particle images in the perspective views, clustered
     and triangulated (Hall (2019) Ch. V). --method focus: depth from focus on a calibrated
-    focal stack (Ch. IV; --dz, --tile, --threshold-sigma, --min-contrast, --supersample;
+    focal stack (Ch. IV; --dz, --tile, --threshold-sigma, --min-contrast, --supersample,
+    --stack;
     --z-lim, --samples1d and --radii as for perspective, the other options do not apply):
     the table has the same columns, n_views and rms_mm empty, plus focus_quality; --plot
     writes the minimum-intensity and maximum-sharpness maps.
@@ -142,7 +147,7 @@ def locate_cmd(
         fparams = FocusParams(z_lim_mm=z_lim, dz_mm=dz, samples1d=samples1d,
                               supersample=supersample, tile_px=tile,
                               threshold_sigma=threshold_sigma, min_contrast=min_contrast,
-                              radii_mm=radii)
+                              radii_mm=radii, stack=stack)
         try:
             fparams.validate()
         except PlenoptrackError as exc:
@@ -219,7 +224,7 @@ def _run_focus(raw: Path, mla: Path, calibration: Path, out: Path, params: Focus
                             background=bg, dark=dk, raw_path=raw)
         res = locate_focus(views, inp.calibration, params=params)
     except PlenoptrackError as exc:
-        raise cli_error(exc, raw) from None
+        raise common_cli_error(exc, raw, FOCUS_OPTION_OF) from None
     write_table(out, res.particles)
     if plot is not None:
         from plenoptrack.plots import plot_focus_maps

@@ -45,10 +45,11 @@ from plenoptrack._shared.regions import label
 from plenoptrack.calibration.file import model_of
 from plenoptrack.calibration.stack import ObjectGrid, iter_object_planes, object_grid
 from plenoptrack.errors import ParameterError
+from plenoptrack.locate import _focus_kernels
 from plenoptrack.locate.params import FocusParams
 
-__all__ = ["FOCUS_COLUMNS", "FocusParams", "FocusResult", "locate_focus", "tenengrad",
-           "tile_thresholds"]  # FocusParams re-exported from locate.params
+__all__ = ["FOCUS_COLUMNS", "FocusParams", "FocusResult", "locate_focus", "stack_frame",
+           "tenengrad", "tile_thresholds"]  # FocusParams re-exported from locate.params
 
 #: The particles table of the focus method: the perspective method's columns (those it
 #: cannot measure -- n_views, rms_mm, the triangulation sigmas -- empty) and
@@ -68,7 +69,8 @@ class FocusResult:
     ``particles``: :data:`FOCUS_COLUMNS`; ``projection``: the minimum- (maximum- for
     bright particles) intensity projection and ``sharpness``: each pixel's largest
     Tenengrad over the stack, both on ``grid``; ``z_mm``: the planes; ``info``: counts and
-    seconds.
+    seconds. The grid and the planes are in the frame of the stack (:func:`stack_frame`):
+    the target frame, or the thin-lens frame for ``stack="thinlens"``.
     """
 
     particles: pd.DataFrame
@@ -80,17 +82,34 @@ class FocusResult:
 
 
 def tenengrad(plane: np.ndarray) -> np.ndarray:
-    """Tenengrad sharpness ``Gx^2 + Gy^2`` (3 x 3 Sobel) of a plane; 0 where the 3 x 3
-    neighbourhood holds an invalid (NaN) pixel."""
-    from scipy import ndimage
+    """Tenengrad sharpness ``Gx^2 + Gy^2`` (3 x 3 Sobel) of a plane; 0 on its border and
+    where the 3 x 3 neighbourhood holds an invalid (NaN) pixel.
 
-    valid = np.isfinite(plane)
-    # the fill value never reaches the result: every pixel near an invalid one is zeroed
-    filled = np.where(valid, plane, 0.0).astype(np.float64)
-    gx = ndimage.sobel(filled, 1)
-    gy = ndimage.sobel(filled, 0)
-    ok = ndimage.minimum_filter(valid, size=3, mode="constant", cval=False)
-    return np.where(ok, gx * gx + gy * gy, 0.0)
+    Parameters
+    ----------
+    plane : ndarray, shape (R, C)
+        An image (intensity units).
+
+    Returns
+    -------
+    ndarray of float64, shape (R, C)
+        Squared gradient, intensity units squared (the Sobel kernel's, as
+        ``scipy.ndimage.sobel``).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> step = np.zeros((5, 5)); step[:, 3:] = 1.0
+    >>> tenengrad(step)[2]
+    array([ 0.,  0., 16., 16.,  0.])
+    """
+    a = np.asarray(plane)
+    if a.ndim != 2:
+        raise ParameterError("plane", f"must be a 2-D image, got shape {a.shape}")
+    a = np.ascontiguousarray(a, dtype=np.float32 if a.dtype == np.float32 else np.float64)
+    out = np.empty(a.shape)
+    _focus_kernels.tenengrad_kernel(a, out)
+    return out
 
 
 def tile_thresholds(image: np.ndarray, tile_px: int, sigma: float, min_contrast: float,
@@ -140,8 +159,8 @@ def locate_focus(views, calibration, *, params: FocusParams | None = None,
     calibration : CalibrationFile or LightFieldModel
     params : FocusParams, optional
     grid : ObjectGrid, optional
-        In-plane grid of the stack (default: the calibrated field at one view pixel,
-        ``params.supersample`` finer).
+        In-plane grid of the stack, in its frame (default: the calibrated field at one
+        view pixel, ``params.supersample`` finer).
 
     Returns
     -------
@@ -151,26 +170,30 @@ def locate_focus(views, calibration, *, params: FocusParams | None = None,
 
     p = params or FocusParams()
     p.validate()
-    model = model_of(calibration)
+    cal = model_of(calibration)
     t0 = time.perf_counter()
-    vol = np.asarray(model.volume, dtype=float)
+    vol = np.asarray(cal.volume, dtype=float)
     lo, hi = p.z_lim_mm if p.z_lim_mm is not None else (float(vol[2, 0]), float(vol[2, 1]))
     res = views.camera.resolution() if views.camera is not None else None
     dz_res = res.dz_mm if res is not None else (hi - lo) / 10.0
     step_z = p.dz_mm if p.dz_mm is not None else dz_res / 20.0
-    zs = np.arange(lo, hi + 1e-9, step_z)
+    # the model the stack is refocused through, and the map of its frame to the target
+    # frame (the calibration itself and the identity, or the nominal thin lens and the
+    # dewarping of the calibration)
+    model, to_target = stack_frame(cal, p.stack, (lo, hi))
+    z_lo, z_hi = (lo, hi) if p.stack == "calibrated" else tuple(model.volume[2])
+    zs = np.arange(z_lo, z_hi + 1e-9, step_z)
     if len(zs) < 3:
-        raise ParameterError("dz_mm", f"gives {len(zs)} planes over {lo} .. {hi} mm; "
-                             "depth from focus needs at least 3")
-    g = grid if grid is not None else object_grid(views, model, supersample=p.supersample)
+        raise ParameterError("dz_mm", f"gives {len(zs)} planes over {z_lo:g} .. {z_hi:g} "
+                             "mm; depth from focus needs at least 3")
+    g = grid if grid is not None else _with_margin(
+        object_grid(views, model, supersample=p.supersample), p.margin_px * p.supersample)
     proj = np.full(g.shape, np.inf if p.dark else -np.inf)
     depth = np.zeros(g.shape, dtype=np.int32)  # the plane of each pixel's extreme
     sharp = np.empty((len(zs), *g.shape), dtype=np.float32)
     for k, (_, plane) in enumerate(iter_object_planes(views, model, zs, grid=g)):
-        better = (plane < proj) if p.dark else (plane > proj)
-        proj = np.where(better, plane, proj)
-        depth[better] = k
-        sharp[k] = tenengrad(plane)
+        # one compiled pass: the plane's Tenengrad into sharp[k], the projection updated
+        _focus_kernels.stack_plane_update(plane, k, bool(p.dark), proj, depth, sharp[k])
     proj[~np.isfinite(proj)] = np.nan
     t_stack = time.perf_counter() - t0
 
@@ -190,18 +213,19 @@ def locate_focus(views, calibration, *, params: FocusParams | None = None,
             rows.append((float(x), float(y), _refine(zs, curve, k), r_mm, quality))
     parts = np.array(rows, dtype=float).reshape(-1, 5)
     info = {"n_planes": len(zs), "dz_mm": step_z, "n_candidates": len(cands),
-            "t_stack_s": t_stack}
+            "stack": p.stack, "t_stack_s": t_stack}
     if len(parts):
-        xyz = parts[:, :3]
+        xyz = to_target(parts[:, :3])
+        parts[:, :3] = xyz
         used = np.ones((len(xyz), views.n_views), dtype=bool)
         size = np.maximum(2.5 * parts[:, 3], 4 * g.step_mm)
         for _ in range(2):  # centre the patches on the particles, then measure again
-            xyz[:, :2] = _dark_centroids(refocus_patches(views, model, xyz, used,
+            xyz[:, :2] = _dark_centroids(refocus_patches(views, cal, xyz, used,
                                                          size_mm=size), xyz, p.dark)
         keep = _merge_line_of_sight(np.column_stack([xyz, parts[:, 3:]]),
                                     p.merge_dz * dz_res, index=True)
         xyz, parts, used, size = xyz[keep], parts[keep], used[keep], size[keep]
-        shapes = measure_shapes(views, model, xyz, used, size_mm=size, dark=p.dark)
+        shapes = measure_shapes(views, cal, xyz, used, size_mm=size, dark=p.dark)
         table = pd.DataFrame({"x_mm": xyz[:, 0], "y_mm": xyz[:, 1], "z_mm": xyz[:, 2]})
         for col in shapes.columns:
             table[col] = shapes[col].to_numpy()
@@ -218,6 +242,47 @@ def locate_focus(views, calibration, *, params: FocusParams | None = None,
     info.update(n_particles=len(table), t_total_s=time.perf_counter() - t0)
     return FocusResult(particles=table[FOCUS_COLUMNS], projection=proj.astype(np.float32),
                        sharpness=sharp.max(axis=0), grid=g, z_mm=zs, info=info)
+
+
+def stack_frame(calibration, stack: str, z_lim_mm: tuple[float, float]):
+    """The model a focal stack is refocused through, and the map of its frame to the
+    target frame.
+
+    ``stack="calibrated"``: the calibration itself and the identity. ``"thinlens"``: the
+    nominal thin lens of the calibration (Hall (2019) Eq. 5, image-aligned camera frame,
+    ``z`` from the nominal focal plane), whose planes of constant ``z`` are the refocus
+    planes of the alpha of Eq. 2 (sampled here on one thin-lens ``(x, y)`` grid), and the
+    calibration's dewarping of thin-lens points into the target frame: the VDW polynomial
+    (Hall (2019) Eq. 6), or the target pose of a thin-lens calibration. The thin-lens
+    model's volume is the bounding box of the calibrated field over ``z_lim_mm`` in its
+    frame, so the stack covers the requested target-frame depths.
+
+    Returns
+    -------
+    (LightFieldModel, callable)
+        ``to_target((N, 3) ndarray) -> (N, 3) ndarray``, mm.
+    """
+    from plenoptrack.calibration.models import VDW, ThinLensModel
+
+    if stack == "calibrated":
+        return calibration, lambda xyz: np.asarray(xyz, dtype=float)
+    if isinstance(calibration, VDW):
+        to_thin, to_target = calibration.to_thin, calibration.to_object
+    elif isinstance(calibration, ThinLensModel):
+        rot, shift = calibration.rotation, np.asarray(calibration.translation_mm, float)
+        to_thin = calibration.to_camera
+        def to_target(xyz):  # noqa: E306 - the inverse of to_camera
+            return (np.atleast_2d(np.asarray(xyz, float)) - shift) @ rot
+    else:
+        raise ParameterError("stack", f"thinlens needs a vdw or thinlens calibration (its "
+                             f"dewarping), this one is {calibration.method}; use the "
+                             "calibrated stack")
+    vol = np.asarray(calibration.volume, dtype=float)
+    corners = np.array(np.meshgrid(vol[0], vol[1], z_lim_mm, indexing="ij")).reshape(3, -1).T
+    thin = to_thin(corners)
+    box = np.column_stack([thin.min(axis=0), thin.max(axis=0)])
+    lens = calibration.lens
+    return ThinLensModel(lens, np.zeros(3), np.zeros(3), box), to_target
 
 
 def _depth_edges(depth: np.ndarray, tol: int) -> np.ndarray:
@@ -273,11 +338,23 @@ def _refine(zs: np.ndarray, curve: np.ndarray, k: int) -> float:
     return z
 
 
+def _with_margin(grid: ObjectGrid, margin_px: int) -> ObjectGrid:
+    """``grid`` grown by ``margin_px`` pixels on every side (same pixel size)."""
+    m = int(margin_px)
+    return ObjectGrid(grid.x0_mm - m * grid.step_mm, grid.y0_mm - m * grid.step_mm,
+                      grid.step_mm, grid.n_rows + 2 * m, grid.n_cols + 2 * m)
+
+
+#: A region may touch pixels without light (beyond the field the views share) along at
+#: most this fraction of its outline; more, and it is a particle cut by the field's edge.
+MAX_INVALID_OUTLINE = 0.25
+
+
 def _candidates(lab: np.ndarray, n: int, proj: np.ndarray, min_area: int):
     """``(region pixels, sharpness support pixels)`` of every whole region of ``lab``: at
-    least ``min_area`` pixels, not touching the grid's border or its invalid pixels. The
-    support is the region grown by two pixels (it holds the particle's edge at every
-    depth)."""
+    least ``min_area`` pixels, not touching the grid's border, and touching its invalid
+    pixels along at most :data:`MAX_INVALID_OUTLINE` of its outline. The support is the
+    region grown by two pixels (it holds the particle's edge at every depth)."""
     from scipy import ndimage
 
     invalid = ~np.isfinite(proj)
@@ -290,7 +367,10 @@ def _candidates(lab: np.ndarray, n: int, proj: np.ndarray, min_area: int):
         if r0 == 0 or c0 == 0 or r1 == lab.shape[0] or c1 == lab.shape[1]:
             continue
         m = lab[r0:r1, c0:c1] == k
-        if m.sum() < min_area or (invalid[r0:r1, c0:c1] & ndimage.binary_dilation(m)).any():
+        if m.sum() < min_area:
+            continue
+        outline = ndimage.binary_dilation(m) & ~m
+        if (invalid[r0:r1, c0:c1] & outline).sum() > MAX_INVALID_OUTLINE * outline.sum():
             continue
         band = ndimage.binary_dilation(m, iterations=2)
         rr, cc = np.nonzero(m)

@@ -22,7 +22,12 @@ import math
 from dataclasses import dataclass, field, fields, replace
 from typing import TYPE_CHECKING, Any
 
-from plenoptrack.defaults import CENTROID_METHODS, DEFAULT_SAMPLES1D, SIZE_METHODS
+from plenoptrack.defaults import (
+    CENTROID_METHODS,
+    DEFAULT_SAMPLES1D,
+    FOCUS_STACKS,
+    SIZE_METHODS,
+)
 from plenoptrack.errors import ParameterError
 
 if TYPE_CHECKING:
@@ -282,6 +287,10 @@ class FocusParams:
     samples1d: int = DEFAULT_SAMPLES1D
     #: Grid pixels per view pixel of the stack.
     supersample: int = 1
+    #: View pixels added on every side of the default grid (the field the centre view
+    #: sees at mid depth), so that particles near the edge of the field, seen by part of
+    #: the aperture, are not cut by the grid's border.
+    margin_px: int = 24
     #: Side of the threshold tiles, grid px.
     tile_px: int = 48
     #: A particle pixel is this many noise sigmas below its tile's background.
@@ -298,15 +307,24 @@ class FocusParams:
     merge_dz: float = 1.0
     #: True: dark particles on a bright background (backlit); False: bright on dark.
     dark: bool = True
+    #: The stack's planes (:data:`plenoptrack.defaults.FOCUS_STACKS`): ``calibrated``,
+    #: planes of the target frame through the calibration; ``thinlens``, thin-lens
+    #: (alpha) planes, the particles dewarped afterwards (a VDW or thin-lens calibration).
+    stack: str = FOCUS_STACKS[0]
 
     def validate(self) -> None:
         """Raise :class:`~plenoptrack.errors.ParameterError` for impossible values."""
         _check_shared(self)
+        if self.stack not in FOCUS_STACKS:
+            raise ParameterError("stack", f"must be one of {', '.join(FOCUS_STACKS)}, got "
+                                 f"{self.stack!r}")
         if self.dz_mm is not None and not (self.dz_mm > 0):
             raise ParameterError("dz_mm", f"must be positive, got {self.dz_mm}")
         for name in ("tile_px", "min_area_px", "supersample"):
             if getattr(self, name) < 1:
                 raise ParameterError(name, f"must be >= 1, got {getattr(self, name)}")
+        if self.margin_px < 0:
+            raise ParameterError("margin_px", f"must be >= 0, got {self.margin_px}")
         if not self.threshold_sigma > 0:
             raise ParameterError("threshold_sigma", f"must be positive, got "
                                  f"{self.threshold_sigma}")
