@@ -23,8 +23,9 @@ References
 
 from __future__ import annotations
 
-import importlib
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from plenoptrack._shared.lazy import lazy_exports
 
 #: Fluid presets: name -> (density kg/m^3, surface tension N/m). Water: the density
 #: Hall (2019) assumes (1000 kg/m^3) and the surface tension of water at 20 degC. The
@@ -73,14 +74,4 @@ if TYPE_CHECKING:
     )
 
 
-def __getattr__(name: str) -> Any:
-    home = _HOME.get(name)
-    if home is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(f"{__name__}.{home}"), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted({*globals(), *__all__})
+__getattr__, __dir__ = lazy_exports(__name__, _HOME, __all__)
