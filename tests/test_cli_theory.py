@@ -63,3 +63,34 @@ def test_errors_are_one_line_exit_2(args, fragment):
 def test_console_script_and_help():
     r = run("--help")
     assert r.returncode == 0 and "theory" in r.stdout
+
+
+OPTICS = ("--focal-length-mm", "105", "--microlens-pitch-mm", "0.077",
+          "--microlens-focal-length-mm", "0.308", "--pixel-pitch-mm", "0.0055")
+
+
+def test_theory_range_json_matches_single_points_and_seed_table1(tmp_path):
+    png = tmp_path / "theory.png"
+    r = run("theory", *OPTICS, "--magnification", "-0.25", "-0.75", "--n", "11", "--json",
+            "--plot", str(png))
+    assert r.returncode == 0, r.stderr
+    rows = json.loads(r.stdout)
+    assert [round(x["magnification"], 3) for x in rows] == pytest.approx(
+        [-0.25 - 0.05 * k for k in range(11)])
+    single = json.loads(run("theory", *OPTICS, "--magnification", "-0.35", "--json").stdout)
+    assert rows[2]["dof_mm"] == pytest.approx(single["dof_mm"], rel=1e-12)
+    assert rows[2]["dof_mm"] == pytest.approx(70.9, abs=0.06)  # seed Table 1, M = 0.35
+    assert rows[0]["dof_mm"] == pytest.approx(140.4, abs=0.06)  # M = 0.25
+    dz = [x["dz_mm"] for x in rows]
+    dx = [x["dx_mm"] for x in rows]
+    assert all(a > b for a, b in zip(dz, dz[1:], strict=False))
+    assert all(a > b for a, b in zip(dx, dx[1:], strict=False))
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 5000
+
+
+def test_theory_list_by_repeated_option_and_table():
+    r = run("theory", *OPTICS, "--magnification", "-0.35", "--magnification", "-0.5")
+    assert r.returncode == 0, r.stderr
+    assert "70.9" in r.stdout and "34.6" in r.stdout and "154.00" in r.stdout
+    bad = run("theory", *OPTICS, "--magnification", "-0.35", "--n", "5")
+    assert bad.returncode == 2 and "--n needs exactly two" in bad.stderr

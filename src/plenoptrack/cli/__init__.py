@@ -72,10 +72,11 @@ def _register() -> None:
         simulate,
         theory,
         track,
+        uncertainty,
     )
 
     for module in (theory, simulate, mla, lightfield, calibrate, locate, track, analyse,
-                   batch, report):
+                   batch, report, uncertainty):
         module.register(app)
 
 

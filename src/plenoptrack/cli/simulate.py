@@ -3,7 +3,9 @@
 Verbs: ``camera`` (write a rig TOML), ``white`` (flat field + micro-image centres),
 ``dots`` (dot-card target + dot positions), ``particles`` (random spheres + their
 positions), ``sequence`` (frames of a moving sphere field + per-frame truth with the true
-particle ids and velocities, :mod:`plenoptrack.simulate.motion`). Images are written as
+particle ids and velocities, :mod:`plenoptrack.simulate.motion`), ``translation`` (a
+static sphere field moved by known traverse steps along z,
+:mod:`plenoptrack.simulate.traverse`). Images are written as
 unsigned-integer TIFF (16-bit, or 32-bit for a 32-bit camera) in counts, indexed
 ``[row, column]``; truth tables as CSV (or Parquet when the name ends in ``.parquet``).
 Lengths in mm, object positions in the target frame (x with columns, y with rows, z away
@@ -464,6 +466,87 @@ def sequence_cmd(
     write_table(out_dir / "frames.csv", pd.DataFrame(rows, columns=["file", "frame", "t_s"]))
     typer.echo(f"{frames} frames, {truth['particle'].nunique()} particles, {len(truth)} truth "
                f"rows -> {out_dir}")
+
+
+@sim_app.command("translation")
+def translation_cmd(
+    camera: CameraOpt,
+    out_dir: Annotated[Path, typer.Option(
+        "--out-dir", "-o", help="Folder for frame_NNNN.tif, truth.csv and frames.csv.")],
+    n: Annotated[int, typer.Option("-n", "--n", help="Number of spheres.")] = 20,
+    traverse_mm: Annotated[tuple[float, float], typer.Option(
+        help="First and last traverse position (the field's displacement along +z), mm.")]
+    = (-5.0, 5.0),
+    steps: Annotated[int, typer.Option(
+        help="Number of frames (traverse positions, evenly spaced).")] = 11,
+    diameter_mm: Annotated[tuple[float, float], typer.Option(
+        help="Diameter range min max, mm.")] = (0.5, 1.0),
+    z_lim: Annotated[tuple[float, float], typer.Option(
+        help="Depth range the spheres are drawn in at traverse 0, mm.")] = (-2.0, 2.0),
+    xy_fill: Annotated[float, typer.Option(
+        help="Fraction of the field of view (at z=0) the centres are drawn in.")] = 0.8,
+    min_separation_mm: Annotated[float, typer.Option(help="Smallest surface gap, mm.")]
+    = 0.5,
+    bright: Annotated[bool, typer.Option(
+        "--bright", help="Bright particles on black (default: backlit shadows).")] = False,
+    tilt_deg: TiltOpt = (0.0, 0.0),
+    shift_mm: ShiftOpt = (0.0, 0.0, 0.0),
+    seed: SeedOpt = 0,
+    no_noise: NoNoiseOpt = False,
+    rays_per_pixel: RaysOpt = 64,
+    exposure: ExposureOpt = 0.7,
+) -> None:
+    """A static sphere field moved by known traverse steps along z (the seed's
+    translation experiment, Chapter IV.C) with truth.
+
+    Writes OUT_DIR/frame_0000.tif ..., OUT_DIR/frames.csv (file,traverse_mm,frame) for
+    `plenoptrack uncertainty translation`, and OUT_DIR/truth.csv (particle,frame,
+    traverse_mm,x_mm,y_mm,z_mm,diameter_mm; particle is the true id). Frame k holds every
+    sphere at z + traverse[k]; a sphere whose centre-view image is off the sensor is not
+    rendered there. Frame k is rendered with noise seed --seed + k.
+    """
+    import numpy as np
+    import pandas as pd
+
+    from plenoptrack.io import write_table
+    from plenoptrack.simulate import Rig, SphereField, in_view, random_spheres, traverse_truth
+
+    if steps < 2:
+        raise PlenoptrackError(f"--steps must be at least 2, got {steps}")
+    if not 0 < xy_fill <= 2:
+        raise PlenoptrackError(f"--xy-fill must be in (0, 2], got {xy_fill}")
+    if z_lim[1] < z_lim[0]:
+        raise PlenoptrackError(f"--z-lim must be min max, got {z_lim}")
+    if not out_dir.is_dir():
+        if out_dir.exists():
+            raise PlenoptrackError("output path exists and is not a folder", out_dir)
+        check_output(out_dir)
+        out_dir.mkdir()
+    cam = _load(camera)
+    hw, hh = Rig.from_camera(cam).field_of_view_mm(0.0)
+    vol = ((-hw * xy_fill, hw * xy_fill), (-hh * xy_fill, hh * xy_fill), tuple(z_lim))
+    spheres = random_spheres(n, vol, tuple(diameter_mm), seed=seed,
+                             min_separation=min_separation_mm)
+    traverse = np.linspace(traverse_mm[0], traverse_mm[1], steps)
+    truth = traverse_truth(pd.DataFrame(spheres), traverse)
+    far = float(np.abs(truth["z_mm"]).max()) + 1.0
+    truth = truth[in_view(truth, cam, z_lim_mm=(-far, far), tilt_deg=tilt_deg,
+                          translation_mm=shift_mm)].reset_index(drop=True)
+    rows = []
+    for k, t in enumerate(traverse):
+        name = f"frame_{k:04d}.tif"
+        here = truth[truth["frame"] == k]
+        scene = SphereField(here[["x_mm", "y_mm", "z_mm", "diameter_mm"]].reset_index(
+            drop=True), backlit=not bright)
+        _render_and_write(cam, scene, out_dir / name, None, "spheres", seed=seed + k,
+                          noise=not no_noise, rays=rays_per_pixel, exposure=exposure,
+                          tilt=tilt_deg, shift=shift_mm)
+        rows.append((name, round(float(t), 12), k))
+    write_table(out_dir / "truth.csv", truth)
+    write_table(out_dir / "frames.csv", pd.DataFrame(rows, columns=["file", "traverse_mm",
+                                                                    "frame"]))
+    typer.echo(f"{steps} frames, {truth['particle'].nunique()} particles, {len(truth)} "
+               f"truth rows -> {out_dir}")
 
 
 def register(app: typer.Typer) -> None:

@@ -42,9 +42,11 @@ from plenoptrack.simulate.scenes import (
     White,
     random_spheres,
 )
+from plenoptrack.simulate.traverse import TRAVERSE_COLUMNS, traverse_truth
 
 __all__ = [
     "MOTIONS",
+    "TRAVERSE_COLUMNS",
     "TRUTH_COLUMNS",
     "DotCard",
     "DotSurface",
@@ -67,4 +69,5 @@ __all__ = [
     "seed_camera",
     "sequence_truth",
     "small_camera",
+    "traverse_truth",
 ]
