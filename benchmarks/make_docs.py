@@ -26,7 +26,8 @@ OUT = HERE.parent / "docs" / "benchmarks.md"
 ORDER = ("startup", "mla", "simulate", "lightfield", "calibration", "stack", "focus",
          "focus_full", "locate",
          "locate_speed",
-         "locate_rigs", "segment_cluster", "shape", "letters_refocus", "track", "batch")
+         "locate_rigs", "segment_cluster", "shape", "letters_refocus", "track",
+         "track_sequence", "batch")
 
 
 def _cell(v) -> str:

@@ -241,6 +241,52 @@ def test_a_killed_batch_resumes_to_the_uninterrupted_tables(data, clean):
     assert runs[1]["frames_this_run"] == N_FRAMES - n_before
 
 
+def _worker_processes(pid: int) -> list:
+    """The Dask worker processes a ``plenoptrack batch`` client started (its children
+    that run a spawned multiprocessing main)."""
+    import psutil
+
+    out = []
+    for child in psutil.Process(pid).children(recursive=True):
+        try:
+            if "spawn_main" in " ".join(child.cmdline()):
+                out.append(child)
+        except psutil.Error:
+            continue
+    return out
+
+
+def test_a_killed_worker_is_replaced_and_no_frame_is_lost(data, clean):
+    """SIGKILL of one worker process while the batch runs: the nanny starts another, the
+    lost task runs again, and the run ends with the uninterrupted run's tables (no frame
+    lost or written twice)."""
+    out = data["dir"] / "worker_killed"
+    log_path = data["dir"] / "worker_killed.log"
+    with open(log_path, "w") as log:
+        proc = subprocess.Popen(_cmd(data, out), stdout=log, stderr=subprocess.STDOUT,
+                                start_new_session=True)
+        try:
+            t0 = time.monotonic()
+            while not list((out / PARTS).glob("part-*.parquet")):
+                assert proc.poll() is None, log_path.read_text()
+                assert time.monotonic() - t0 < 120
+                time.sleep(0.01)
+            workers = _worker_processes(proc.pid)
+            assert len(workers) == 2, workers
+            workers[0].send_signal(signal.SIGKILL)  # mid-run: it holds a task
+            workers[0].wait(timeout=10)
+            assert proc.wait(timeout=300) == 0, log_path.read_text()
+        finally:
+            try:
+                os.killpg(proc.pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+    _same_tables(out, clean)
+    parts = sorted((out / PARTS).iterdir())
+    assert [p.name for p in parts] == [part_path(out, k).name for k in range(N_FRAMES)]
+    assert read_manifest(out)["runs"][-1]["status"] == "complete"
+
+
 def _flip_byte_in_data(path: Path) -> None:
     import pyarrow.parquet as pq
 
