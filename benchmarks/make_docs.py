@@ -25,7 +25,7 @@ OUT = HERE.parent / "docs" / "benchmarks.md"
 #: Benchmark names in the order of their sections.
 ORDER = ("startup", "mla", "simulate", "lightfield", "calibration", "stack", "focus",
          "focus_full", "locate",
-         "locate_speed",
+         "locate_speed", "locate_scaling", "locate_scaling_counts",
          "locate_rigs", "segment_cluster", "shape", "letters_refocus", "track",
          "track_sequence", "batch")
 
