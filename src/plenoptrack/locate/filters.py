@@ -44,10 +44,16 @@ def drop_weak(pool: ParticlePool, frame: FrameGeometry, *, min_views: int,
     """Dissolve particles seen in fewer than ``min_views`` views, without a position, or
     outside the depth limits by more than ``depth_margin`` times the depth range.
 
+    The images of a particle seen in enough views but outside the depth limits are
+    retired, not freed: they are a particle's, one the limits exclude, and clustered
+    again they would make it again in every later round (on rigs calibrated to +-10 mm
+    with spheres out to 13 mm, the rounds never stopped before ``max_rounds``). The
+    images of the others become free for the next round.
+
     Parameters
     ----------
     pool : ParticlePool
-        Particles with images are tested; their images become free.
+        Particles with images are tested.
     frame : FrameGeometry
         The depth limits ``z_lo_mm .. z_hi_mm``.
     min_views : int
@@ -63,12 +69,13 @@ def drop_weak(pool: ParticlePool, frame: FrameGeometry, *, min_views: int,
     n = (pool.members >= 0).sum(axis=1)
     z = pool.tri.xyz[:, 2] if pool.tri is not None else np.full(len(pool.members), np.nan)
     span = frame.z_hi_mm - frame.z_lo_mm
-    out = (n > 0) & ((n < min_views) | ~np.isfinite(z)
-                     | (z < frame.z_lo_mm - depth_margin * span)
-                     | (z > frame.z_hi_mm + depth_margin * span))
-    rows = np.flatnonzero(out)
-    pool.dissolve(rows)
-    return rows
+    weak = (n > 0) & ((n < min_views) | ~np.isfinite(z))
+    with np.errstate(invalid="ignore"):
+        beyond = (n >= min_views) & ((z < frame.z_lo_mm - depth_margin * span)
+                                     | (z > frame.z_hi_mm + depth_margin * span))
+    pool.dissolve(np.flatnonzero(weak))
+    pool.dissolve(np.flatnonzero(beyond), retire=True)
+    return np.flatnonzero(weak | beyond)
 
 
 def drop_fragments(pool: ParticlePool, rows: np.ndarray, *, min_fraction: float
