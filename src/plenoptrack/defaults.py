@@ -28,3 +28,8 @@ LOCATE_METHODS = ("perspective", "focus")
 #: (alpha) planes dewarped afterwards through a VDW or thin-lens calibration, as Hall
 #: (2019) Chapter IV did.
 FOCUS_STACKS = ("calibrated", "thinlens")
+
+#: Particle polarity (``locate --particles``), the default first: detected from the
+#: skewness of the flattened views, dark particles on a bright background (backlit
+#: shadows), bright particles on a dark background.
+PARTICLE_POLARITIES = ("auto", "dark", "bright")

@@ -32,7 +32,7 @@ OPTION_OF = {
     "threshold_window_px": "threshold_window", "cluster_planes": "cluster_planes",
     "min_views": "min_views", "restrict_shape": "restrict_shape", "centroid": "centroid",
     "size_method": "size_method", "split_merged": "split_merged", "deblend": "deblend",
-    "seed": "seed",
+    "seed": "seed", "particles": "particles",
 }
 
 #: FocusParams field -> the option that sets it (``--method focus``); z_lim_mm,
@@ -83,6 +83,7 @@ def locate_cmd(
         help="Background image: views are divided by its views.")] = None,
     dark: Annotated[Path | None, typer.Option(
         "--dark", help="Dark frame subtracted from RAW and from the background.")] = None,
+    particles: Annotated[str, typer.Option(help=HELP["particles"])] = _D.particles,
     centroid: Annotated[str, typer.Option(help=HELP["centroid"])] = _D.centroid,
     size_method: Annotated[str, typer.Option(help=HELP["size_method"])] = _D.size_method,
     split_merged: Annotated[bool, typer.Option(
@@ -138,7 +139,7 @@ def locate_cmd(
         threshold_window_px=threshold_window,
         cluster_planes=cluster_planes, min_views=min_views, restrict_shape=restrict_shape,
         centroid=centroid, size_method=size_method, split_merged=split_merged,
-        deblend=deblend, seed=seed)
+        deblend=deblend, seed=seed, particles=particles)
     try:
         params.validate()
     except PlenoptrackError as exc:
@@ -147,7 +148,7 @@ def locate_cmd(
         fparams = FocusParams(z_lim_mm=z_lim, dz_mm=dz, samples1d=samples1d,
                               supersample=supersample, tile_px=tile,
                               threshold_sigma=threshold_sigma, min_contrast=min_contrast,
-                              radii_mm=radii, stack=stack)
+                              radii_mm=radii, stack=stack, dark=particles != "bright")
         try:
             fparams.validate()
         except PlenoptrackError as exc:

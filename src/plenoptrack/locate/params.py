@@ -26,6 +26,7 @@ from plenoptrack.defaults import (
     CENTROID_METHODS,
     DEFAULT_SAMPLES1D,
     FOCUS_STACKS,
+    PARTICLE_POLARITIES,
     SIZE_METHODS,
 )
 from plenoptrack.errors import ParameterError
@@ -67,6 +68,11 @@ class LocateParams:
         were its own lens: a fixed default gives wrong planes for every other lens.)
     eccentricity : (float, float)
         Accepted particle-image eccentricity (Hall (2019): 0-0.8).
+    particles : str
+        Particle polarity (:data:`plenoptrack.defaults.PARTICLE_POLARITIES`): ``auto``
+        detects it once for all views from the skewness of the flattened intensities
+        (a field with few particles can fool it), ``dark`` for backlit shadows,
+        ``bright`` for particles brighter than the background.
     threshold_window_px : int
         Averaging window subtracted before thresholding, view px (Hall (2019): 100).
     cluster_planes : int
@@ -166,6 +172,9 @@ class LocateParams:
     split_merged: bool = _param(
         True, "Split touching particle images along their necks (off: the segmentation "
         "of Hall (2019)).")
+    particles: str = _param(
+        PARTICLE_POLARITIES[0], "Particle polarity: auto (from the skewness of the views), "
+        "dark (backlit shadows) or bright (on a dark background).")
     add_radius_px: float = _param(
         0.75, "Allowable distance of an added image from its predicted position, view px.")
     max_rounds: int = _param(5, "Most passes of the cluster / triangulate / add loop.")
@@ -221,6 +230,9 @@ class LocateParams:
         if m is not None and not (math.isfinite(m) and m < 0):
             raise ParameterError("magnification", f"must be negative (the image is "
                                  f"inverted), got {m}")
+        if self.particles not in PARTICLE_POLARITIES:
+            raise ParameterError("particles", f"must be one of "
+                                 f"{', '.join(PARTICLE_POLARITIES)}, got {self.particles!r}")
         if self.centroid not in CENTROID_METHODS:
             raise ParameterError("centroid", f"must be one of {', '.join(CENTROID_METHODS)},"
                                  f" got {self.centroid!r}")

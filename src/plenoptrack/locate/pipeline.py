@@ -323,7 +323,8 @@ def locate_views(views: Views, model: LightFieldModel, *,
     seg = segment_views(
         views, threshold_window_px=params.threshold_window_px, radii_mm=params.radii_mm,
         eccentricity=params.eccentricity, centroid=params.centroid,
-        split_merged=params.split_merged)
+        split_merged=params.split_merged,
+        dark=None if params.particles == "auto" else params.particles == "dark")
     images = seg.images
     dark = bool(images.attrs.get("dark", True))
     info.n_images = len(images)
