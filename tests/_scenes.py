@@ -27,3 +27,26 @@ def sphere_lattice(camera, *, fill: tuple[float, float], z_mm: tuple[float, floa
         "z_mm": rng.permutation(np.linspace(z_mm[0], z_mm[1], n)),
         "diameter_mm": rng.uniform(*diameter_mm, n),
     })
+
+
+def ideal_rig_files(camera, folder):
+    """The simulator's own rig as the files a user would hand the verbs, in ``folder``:
+    ``cam.toml``, ``mla.json`` (the ideal grid), ``white.tif`` (noise-free, 16 rays per
+    pixel) and ``cal.json`` (an identity-pose thin lens over +-10 mm, the calibration the
+    simulator's target frame implies). Returns their paths in that order."""
+    from plenoptrack.calibration.file import CalibrationFile
+    from plenoptrack.calibration.models.thinlens import ThinLensModel
+    from plenoptrack.io import write_tiff
+    from plenoptrack.simulate import White, ideal_grid, render
+
+    camf, mla, white, cal = (folder / n for n in ("cam.toml", "mla.json", "white.tif",
+                                                   "cal.json"))
+    camf.write_text(camera.to_toml())
+    grid = ideal_grid(camera)
+    grid.save(mla)
+    write_tiff(white, np.rint(render(camera, White(), noise=False, rays_per_pixel=16).image)
+               .astype(np.uint16))
+    vol = np.array([[-10.0, 10.0], [-10.0, 10.0], [-10.0, 10.0]])
+    CalibrationFile(ThinLensModel(camera.optics, np.zeros(3), np.zeros(3), vol),
+                    grid.fingerprint(), 1.0, 11, np.zeros((0, 2)), camera=camera).save(cal)
+    return camf, mla, white, cal

@@ -7,6 +7,7 @@ import numpy as np
 import pandas as pd
 import pytest
 from _cli import fails, ok
+from _scenes import ideal_rig_files
 
 from plenoptrack.errors import ParameterError
 from plenoptrack.io import read_image
@@ -230,25 +231,12 @@ def test_end_to_end_sequence_locate_track_score(tmp_path, capsys):
     spheres (1 mm apart) well inside a 640 x 480 px field moving 2 dx in-plane and 0.2 dz in depth
     per frame (issue 13's targets on a lighter case: link precision >= 0.99, recall
     >= 0.97, velocity RMS <= 0.5 dx / dt in-plane and 0.5 dz / dt in depth)."""
-    from plenoptrack.calibration.file import CalibrationFile
-    from plenoptrack.calibration.models.thinlens import ThinLensModel
     from plenoptrack.evaluate import score_tracks
-    from plenoptrack.io import write_tiff
-    from plenoptrack.simulate import White, ideal_grid, render
 
     cam = small_camera(width_px=640, height_px=480)
     res = cam.resolution()
     dx, dz, dt = res.dx_mm, res.dz_mm, 1e-3
-    camf, mla, cal, white = (tmp_path / n for n in ("cam.toml", "mla.json", "cal.json",
-                                                     "white.tif"))
-    camf.write_text(cam.to_toml())
-    grid = ideal_grid(cam)
-    grid.save(mla)
-    write_tiff(white, np.rint(render(cam, White(), noise=False, rays_per_pixel=16).image)
-               .astype(np.uint16))
-    vol = np.array([[-10.0, 10.0], [-10.0, 10.0], [-10.0, 10.0]])
-    CalibrationFile(ThinLensModel(cam.optics, np.zeros(3), np.zeros(3), vol),
-                    grid.fingerprint(), 1.0, 11, np.zeros((0, 2)), camera=cam).save(cal)
+    camf, mla, white, cal = ideal_rig_files(cam, tmp_path)
     v = (2 * dx / dt, -1.5 * dx / dt, 0.2 * dz / dt)
     seq = tmp_path / "seq"
     ok(capsys, "simulate", "sequence", "--camera", camf, "--motion", "translate", "-n", "10",

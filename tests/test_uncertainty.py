@@ -9,8 +9,9 @@ import math
 import numpy as np
 import pandas as pd
 import pytest
+from _cli import ok
+from _scenes import ideal_rig_files
 
-from plenoptrack.cli import main
 from plenoptrack.simulate import small_camera
 from plenoptrack.uncertainty import (
     PropagationParams,
@@ -18,14 +19,6 @@ from plenoptrack.uncertainty import (
     propagate,
     thin_lens_rig,
 )
-
-
-def ok(capsys, *args):
-    with pytest.raises(SystemExit) as e:
-        main([str(a) for a in args])
-    out = capsys.readouterr()
-    assert e.value.code == 0, out.err
-    return out.out
 
 
 @pytest.fixture(scope="module")
@@ -267,22 +260,9 @@ def test_simulated_translation_series_end_to_end(tmp_path, capsys):
     so the truth's errors are compared with each particle's mean removed."""
     from scipy.spatial import cKDTree
 
-    from plenoptrack.calibration.file import CalibrationFile
-    from plenoptrack.calibration.models.thinlens import ThinLensModel
-    from plenoptrack.io import write_tiff
-    from plenoptrack.simulate import White, ideal_grid, render
 
     cam = small_camera(width_px=480, height_px=360)
-    camf, mla, cal, white = (tmp_path / n for n in ("cam.toml", "mla.json", "cal.json",
-                                                     "white.tif"))
-    camf.write_text(cam.to_toml())
-    grid = ideal_grid(cam)
-    grid.save(mla)
-    write_tiff(white, np.rint(render(cam, White(), noise=False, rays_per_pixel=16).image)
-               .astype(np.uint16))
-    vol = np.array([[-10.0, 10.0], [-10.0, 10.0], [-10.0, 10.0]])
-    CalibrationFile(ThinLensModel(cam.optics, np.zeros(3), np.zeros(3), vol),
-                    grid.fingerprint(), 1.0, 11, np.zeros((0, 2)), camera=cam).save(cal)
+    camf, mla, white, cal = ideal_rig_files(cam, tmp_path)
     series = tmp_path / "series"
     ok(capsys, "simulate", "translation", "--camera", camf, "-n", 8, "--steps", 7,
        "--traverse-mm", -3, 3, "--min-separation-mm", 1.0, "--xy-fill", 0.7,

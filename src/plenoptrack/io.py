@@ -157,6 +157,24 @@ def read_mean_image(paths: list[str | os.PathLike] | tuple) -> np.ndarray:
     return (acc / len(paths)).astype(np.float32)
 
 
+def output_folder(path: str | os.PathLike, what: str = "output folder") -> Path:
+    """The folder ``path``, created (with its parents) if missing.
+
+    Raises
+    ------
+    PlenoptrackError
+        ``path`` is a file, or cannot be created (the message names it as ``what``).
+    """
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise PlenoptrackError(f"{what} is a file", out)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise PlenoptrackError(f"cannot create the {what}: {exc.strerror}", out) from exc
+    return out
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temporary path beside ``path``; rename it onto ``path`` on success.

@@ -25,7 +25,7 @@ import pandas as pd
 
 from plenoptrack.calibration.models.base import LightFieldModel
 from plenoptrack.errors import PlenoptrackError
-from plenoptrack.io import atomic_path
+from plenoptrack.io import atomic_path, output_folder
 from plenoptrack.lightfield.views import Views
 
 __all__ = ["plot_particles"]
@@ -205,13 +205,7 @@ def plot_particles(out_dir: str | os.PathLike, views: Views, particles: pd.DataF
     import matplotlib
 
     matplotlib.use("Agg", force=False)
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise PlenoptrackError("plot folder is a file", out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise PlenoptrackError(f"cannot create the plot folder: {exc.strerror}", out) from exc
+    out = output_folder(out_dir, "plot folder")
     t = _table(particles)
     mdl = model if model is not None else _default_model(views)
     paths = [out / "centre_view.png", out / "particles_3d.png"]
@@ -240,13 +234,7 @@ def plot_focus_maps(out_dir: str | os.PathLike, result) -> list[Path]:
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise PlenoptrackError("plot folder is a file", out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise PlenoptrackError(f"cannot create the plot folder: {exc.strerror}", out) from exc
+    out = output_folder(out_dir, "plot folder")
     g = result.grid
     extent = (g.x0_mm - g.step_mm / 2, g.x0_mm + (g.n_cols - 0.5) * g.step_mm,
               g.y0_mm + (g.n_rows - 0.5) * g.step_mm, g.y0_mm - g.step_mm / 2)

@@ -166,15 +166,9 @@ def plot_fragments(out_dir: str | os.PathLike, views, particles: pd.DataFrame, m
     from matplotlib.figure import Figure
     from matplotlib.patches import Ellipse
 
-    from plenoptrack.io import atomic_path, write_table
+    from plenoptrack.io import atomic_path, output_folder, write_table
 
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise PlenoptrackError("output folder is a file", out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise PlenoptrackError(f"cannot create the folder: {exc.strerror}", out) from exc
+    out = output_folder(out_dir)
     o = fragment_outlines(particles, views, model)
     x, y, z = (o[c].to_numpy() for c in ("x_mm", "y_mm", "z_mm"))
     size, grey = _area_style(o["area_mm2"].to_numpy())

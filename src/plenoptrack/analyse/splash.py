@@ -49,6 +49,7 @@ import pandas as pd
 
 from plenoptrack.analyse import FLUIDS
 from plenoptrack.errors import ParameterError, PlenoptrackError
+from plenoptrack.io import output_folder
 
 __all__ = ["Drop", "SplashResult", "analyse_splash", "component_fits", "diameter_histogram",
            "displacement_pairs", "drop_from_track", "nondimensional_time", "plot_splash",
@@ -516,7 +517,7 @@ def write_splash(out_dir: str | os.PathLike, result: SplashResult, *,
     """
     from plenoptrack.io import write_json, write_table
 
-    out = _folder(out_dir)
+    out = output_folder(out_dir)
     paths = [out / "summary.json"]
     write_json(paths[0], _jsonable(result.summary))
     for name, table in (("table.csv", result.table), ("droplets.csv", result.droplets),
@@ -527,17 +528,6 @@ def write_splash(out_dir: str | os.PathLike, result: SplashResult, *,
     if plots:
         paths += plot_splash(out, result)
     return paths
-
-
-def _folder(out_dir) -> Path:
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise PlenoptrackError("output folder is a file", out)
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise PlenoptrackError(f"cannot create the folder: {exc.strerror}", out) from exc
-    return out
 
 
 def _save(fig, path: Path) -> None:
@@ -557,7 +547,7 @@ def plot_splash(out_dir: str | os.PathLike, result: SplashResult) -> list[Path]:
     matplotlib.use("Agg", force=False)
     from matplotlib.figure import Figure
 
-    out = _folder(out_dir)
+    out = output_folder(out_dir)
     s = result.summary
     ref = s["reference_frame"]
     pairs = result.pairs[result.pairs["frame"] == ref] if ref is not None else \
