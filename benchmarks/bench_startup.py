@@ -8,6 +8,11 @@ Every figure is the wall-clock time of a fresh ``plenoptrack`` process, as a she
   command-line tool (``simulate camera --preset small``, 7 target planes, DLFC
   calibration; cached in ``--data``), with numba's cache warm, against the same call
   (``plenoptrack.cli.main`` with the same arguments) repeated in one warm Python process;
+* the dependency floor: a fresh process that only imports the libraries a ``locate``
+  process loads (typer, numpy, tifffile, numba with one kernel loaded from its cache,
+  scipy.spatial, pandas) and does nothing else, and the same without pandas; next to the
+  interpreter alone (``python -c pass``). The per-process overhead of ``locate`` cannot be
+  smaller than the floor: what the project adds is the overhead less the floor;
 * the first call after an installation, i.e. with an empty numba cache
   (``NUMBA_CACHE_DIR`` pointing at a fresh folder): ``locate`` compiling its kernels,
   and :func:`plenoptrack.runtime.precompile` followed by the first ``locate``.
@@ -97,6 +102,21 @@ for name, mod in list(sys.modules.items()):
 print(json.dumps(compiled))
 """
 
+#: The dependency floor (written beside the rig so that numba can cache the kernel).
+FLOOR_CODE = """
+import numpy, tifffile, typer
+import numba
+{pandas}import scipy.spatial
+
+
+@numba.njit(cache=True)
+def one(x):
+    return x + 1.0
+
+
+one(1.0)
+"""
+
 PRECOMPILE_CODE = """
 import json
 from plenoptrack.runtime import precompile
@@ -172,6 +192,9 @@ def main() -> None:
                  figures["locate in a warm process"]["median_s"]])
     gap = figures["plenoptrack locate (1.7 MP, 40 spheres)"]["min_s"] - min(warm[1:])
     figures["per-process overhead of locate"] = {"min_s": round(gap, 3)}
+    floor = _floor(data, a.reps, rows, figures)
+    figures["per-process overhead of locate"]["over_dependency_floor_s"] = round(
+        gap - floor, 3)
 
     if not a.no_cold:
         with tempfile.TemporaryDirectory(prefix="numba_cache_") as d1:
@@ -201,10 +224,28 @@ def main() -> None:
         med = f"{r[3]:9.3f}" if r[3] != "" else ""
         print(f"{r[0]:{w}s} {r[1]:24s} {r[2]:10.3f} {med}")
     print(f"per-process overhead of locate (fresh fastest - warm fastest): {gap:.3f} s")
+    print(f"  of which the dependency floor {floor:.3f} s, the project's own part "
+          f"{gap - floor:.3f} s")
     if "first locate after precompile" in figures:
         n = sum(figures["first locate after precompile"]["kernels_compiled"].values())
         print(f"kernel signatures compiled by the first locate after precompile: {n}")
     _save(rows, figures, a.reps)
+
+
+def _floor(data: Path, reps: int, rows: list[list], figures: dict) -> float:
+    """Fresh processes that only load the dependencies; the fastest full floor (s)."""
+    items = [("python -c pass", "interpreter alone", [sys.executable, "-c", "pass"])]
+    for label, pandas in [("dependency floor (imports + one cached kernel)", "import pandas\n"),
+                          ("dependency floor without pandas", "")]:
+        name = "floor_pandas.py" if pandas else "floor_no_pandas.py"
+        (data / name).write_text(FLOOR_CODE.format(pandas=pandas))
+        _run([sys.executable, name], data)  # fills numba's cache
+        items.append((label, "fresh process", [sys.executable, name]))
+    for label, how, cmd in items:
+        st = _stat([_run(cmd, data)[0] for _ in range(reps)])
+        figures[label] = st
+        rows.append([label, how, st["min_s"], st["median_s"]])
+    return figures["dependency floor (imports + one cached kernel)"]["min_s"]
 
 
 def _save(rows: list[list], figures: dict, reps: int) -> None:
