@@ -84,10 +84,90 @@ SCALING = CACHE / "scaling"
 
 
 @dataclass(frozen=True)
+class RigSpec:
+    """A benchmark rig: camera, pose, dot cards and rendering (made once, cached)."""
+
+    size: str  # "1600" (1600 x 1064 px) or "6600" (6600 x 4400 px)
+    layout: str = "hexagonal"
+    magnification: float = MAG
+    rotation_deg: float = 0.0
+    k1: float = 0.05
+    tilt_deg: tuple[float, float] = TILT
+    cards_mm: tuple[float, float] = (-13.0, 13.0)
+    planes: int = 11
+
+    @property
+    def large(self) -> bool:
+        return self.size == "6600"
+
+    @property
+    def rays(self) -> int:
+        return 4 if self.large else 16
+
+    def camera(self):
+        from dataclasses import replace
+
+        from plenoptrack.simulate import seed_camera, small_camera
+
+        cam = (seed_camera(magnification=self.magnification, layout=self.layout)
+               if self.large else small_camera(layout=self.layout,
+                                               magnification=self.magnification))
+        return replace(cam, main_lens=replace(cam.main_lens, distortion_k1=self.k1),
+                       microlens_array=replace(cam.microlens_array,
+                                               rotation_deg=self.rotation_deg))
+
+    def describe(self) -> str:
+        return (f"{'6600 x 4400' if self.large else '1600 x 1064'} px, {self.layout} MLA "
+                f"turned {self.rotation_deg:g} deg, M {self.magnification:g}, k1 {self.k1:g}, "
+                f"tilt ({self.tilt_deg[0]:g}, {self.tilt_deg[1]:g}) deg, DLFC on "
+                f"{self.planes} cards over z = {self.cards_mm[0]:g} .. {self.cards_mm[1]:g} mm")
+
+
+#: The rigs. ``rig1600`` / ``rig6600`` are bench_locate.py's (cards over -10 .. 10 mm: the
+#: first runs of this benchmark, kept to re-run them); ``hex*`` are the same optics with
+#: cards over the whole depth of the cases (-13 .. 13 mm); ``rect*`` a second rig:
+#: rectangular MLA turned 0.8 deg, M -0.4, k1 -0.03, tilt (2, 1.5) deg.
+RIGS = {
+    "rig1600": RigSpec("1600", cards_mm=(-10.0, 10.0)),
+    "rig6600": RigSpec("6600", cards_mm=(-10.0, 10.0)),
+    "hex1600": RigSpec("1600"),
+    "hex6600": RigSpec("6600"),
+    "rect1600": RigSpec("1600", layout="rectangular", magnification=-0.4, rotation_deg=0.8,
+                        k1=-0.03, tilt_deg=(2.0, 1.5)),
+    "rect6600": RigSpec("6600", layout="rectangular", magnification=-0.4, rotation_deg=0.8,
+                        k1=-0.03, tilt_deg=(2.0, 1.5)),
+}
+
+
+def load_rig(name: str):
+    """Grid, calibration and white image of rig ``name`` (calibrated once and cached)."""
+    if name in ("rig1600", "rig6600"):
+        return _rig(name)
+    from plenoptrack.calibration.file import CalibrationFile
+    from plenoptrack.evaluate import simulated_calibration
+    from plenoptrack.mla.grid import MicrolensGrid
+
+    spec, d = RIGS[name], CACHE / name
+    if not (d / "cal.json").exists():
+        t = time.perf_counter()
+        rig = simulated_calibration(spec.camera(), tilt_deg=spec.tilt_deg,
+                                    z_range_mm=spec.cards_mm, planes=spec.planes,
+                                    rays_per_pixel=spec.rays)
+        d.mkdir(parents=True, exist_ok=True)
+        rig.grid.save(d / "mla.json")
+        write_tiff(d / "white.tif", rig.white)
+        rig.calibration.save(d / "cal.json")  # written last: marks the cache complete
+        print(f"made and calibrated the {name} rig in {time.perf_counter() - t:.0f} s "
+              f"-> {d}", flush=True)
+    grid = MicrolensGrid.load(d / "mla.json")
+    return grid, CalibrationFile.load(d / "cal.json", grid), read_image(d / "white.tif")
+
+
+@dataclass(frozen=True)
 class Case:
     """One benchmark frame: rig, number of spheres, depth range and diameter range."""
 
-    rig: str  # "rig1600" or "rig6600"
+    rig: str  # a key of RIGS
     n: int
     zmax_mm: float
     d_mm: tuple[float, float] = (0.5, 1.2)
@@ -96,11 +176,16 @@ class Case:
     @property
     def name(self) -> str:
         d = "" if self.d_mm == (0.5, 1.2) else f"_d{self.d_mm[0]:g}-{self.d_mm[1]:g}"
-        return f"{self.rig[3:]}_n{self.n}_z{self.zmax_mm:g}{d}"
+        rig = self.rig[3:] if self.rig.startswith("rig") else self.rig
+        return f"{rig}_n{self.n}_z{self.zmax_mm:g}{d}"
+
+    @property
+    def spec(self) -> RigSpec:
+        return RIGS[self.rig]
 
     @property
     def large(self) -> bool:
-        return self.rig == "rig6600"
+        return self.spec.large
 
     @property
     def sweeps(self) -> list[str]:
@@ -120,12 +205,24 @@ class Case:
         return out
 
 
-SMALL = [Case("rig1600", 40, 4.0), Case("rig1600", 40, 8.0), Case("rig1600", 40, 13.0),
-         Case("rig1600", 20, 13.0), Case("rig1600", 80, 13.0),
-         Case("rig1600", 40, 13.0, (0.5, 0.7)), Case("rig1600", 40, 13.0, (1.0, 1.2))]
-LARGE = [Case("rig6600", 40, 13.0), Case("rig6600", 100, 13.0), Case("rig6600", 250, 13.0),
-         Case("rig6600", 500, 13.0), Case("rig6600", 500, 4.0), Case("rig6600", 500, 8.0)]
-ALL = {c.name: c for c in SMALL + LARGE}
+def _small(rig: str) -> list[Case]:
+    return [Case(rig, 40, 4.0), Case(rig, 40, 8.0), Case(rig, 40, 13.0), Case(rig, 20, 13.0),
+            Case(rig, 80, 13.0), Case(rig, 40, 13.0, (0.5, 0.7)),
+            Case(rig, 40, 13.0, (1.0, 1.2))]
+
+
+def _large(rig: str) -> list[Case]:
+    return [Case(rig, 40, 13.0), Case(rig, 100, 13.0), Case(rig, 250, 13.0),
+            Case(rig, 500, 13.0), Case(rig, 500, 4.0), Case(rig, 500, 8.0)]
+
+
+#: The default run: the sweeps on the hexagonal rigs calibrated over the cases' depth,
+#: and the target cases (|z| <= 13 mm: 40 spheres on 1.7 MP, 500 on 29 MP) on the second rig.
+SMALL = _small("hex1600") + [Case("rect1600", 40, 13.0)]
+LARGE = _large("hex6600") + [Case("rect6600", 500, 13.0)]
+#: The first runs (rigs calibrated over -10 .. 10 mm), by name.
+LEGACY = _small("rig1600") + _large("rig6600")
+ALL = {c.name: c for c in SMALL + LARGE + LEGACY}
 
 
 def field_mm(cam) -> tuple[float, float]:
@@ -153,8 +250,8 @@ def frame_of(case: Case, cam) -> np.ndarray:
     if not p.exists():
         t = time.perf_counter()
         img = render(cam, SphereField(truth_of(case, cam)),
-                     rays_per_pixel=4 if case.large else 16, seed=1000 + case.seed,
-                     tilt_deg=TILT).image
+                     rays_per_pixel=case.spec.rays, seed=1000 + case.seed,
+                     tilt_deg=case.spec.tilt_deg).image
         SCALING.mkdir(parents=True, exist_ok=True)
         write_tiff(p, img)
         print(f"  rendered {p.name} in {time.perf_counter() - t:.0f} s")
@@ -182,10 +279,10 @@ def _status_mib(key: str) -> float:
     return float("nan")
 
 
-def _overlap_fraction(truth, model, uv) -> tuple[float, float]:
+def _overlap_fraction(truth, model, uv, magnification: float) -> tuple[float, float]:
     """Of the true particle images (sphere x view), the fraction that touch another
     sphere's image in their view; and the mean number of clean views per sphere."""
-    clean = clean_views(truth, model, uv, magnification=MAG)
+    clean = clean_views(truth, model, uv, magnification=magnification)
     n_img = len(truth) * len(uv)
     return (1.0 - clean.sum() / n_img if n_img else float("nan"),
             float(np.mean(clean)) if len(clean) else float("nan"))
@@ -212,7 +309,8 @@ def run_case(case: Case, grid, cal, wf, reps: int, params: LocateParams) -> dict
     r, views = best.pop("r"), best.pop("views")
     info = r.info
     s = score_particles(r.particles, truth)
-    in_field = visible_views(truth, cal.model, views, magnification=MAG) >= 10
+    in_field = visible_views(truth, cal.model, views,
+                             magnification=cam.main_lens.magnification) >= 10
     s_in = score_particles(r.particles, truth[in_field].reset_index(drop=True))
     # ... and within the depth limits locate accepts (the calibrated range, grown by
     # depth_margin): spheres beyond them cannot be found
@@ -221,7 +319,8 @@ def run_case(case: Case, grid, cal, wf, reps: int, params: LocateParams) -> dict
     zt = truth["z_mm"].to_numpy(float)
     in_range = in_field & (zt >= z_lo - tol) & (zt <= z_hi + tol)
     s_rng = score_particles(r.particles, truth[in_range].reset_index(drop=True))
-    ovl, clean_mean = _overlap_fraction(truth, cal.model, views.uv_mm)
+    mag = cam.main_lens.magnification
+    ovl, clean_mean = _overlap_fraction(truth, cal.model, views.uv_mm, mag)
     rounds = info.rounds
     im = r.images
     deb = im["deblended"].to_numpy(bool) if "deblended" in im else np.zeros(len(im), bool)
@@ -353,6 +452,8 @@ def main() -> None:
     ap.add_argument("--cases", nargs="+", choices=sorted(ALL), help="these cases only")
     ap.add_argument("--reps", type=int, default=2, help="timed calls per case (fastest kept)")
     ap.add_argument("--list", action="store_true", help="print the cases and exit")
+    ap.add_argument("--rigs-only", action="store_true",
+                    help="make (calibrate and cache) the rigs of the cases and exit")
     ap.add_argument("--render-only", action="store_true",
                     help="render (cache) the frames of the cases and exit")
     ap.add_argument("--profile", choices=sorted(ALL), help="cProfile one case (not saved)")
@@ -365,6 +466,8 @@ def main() -> None:
                          "saved with the variant _set)")
     a = ap.parse_args()
     if a.list:
+        for k, v in RIGS.items():
+            print(f"rig {k}: {v.describe()}")
         for c in ALL.values():
             print(f"{c.name}: {c.rig}, {c.n} spheres, |z| <= {c.zmax_mm:g} mm, "
                   f"{c.d_mm[0]:g}-{c.d_mm[1]:g} mm ({', '.join(c.sweeps)})")
@@ -376,8 +479,10 @@ def main() -> None:
                              (kv.split("=", 1) for kv in a.set)})
     rows, rigs = [], {}
     for rig in dict.fromkeys(c.rig for c in cases):
-        grid, cal, white = _rig(rig)
-        rigs[rig] = cal.method
+        grid, cal, white = load_rig(rig)
+        rigs[rig] = RIGS[rig].describe()
+        if a.rigs_only:
+            continue
         mine = [c for c in cases if c.rig == rig]
         if a.render_only:
             for c in mine:
@@ -408,7 +513,7 @@ def main() -> None:
             row = run_case(c, grid, cal, wf, a.reps, params)
             _print(row)
             rows.append(row)
-    if a.render_only:
+    if a.render_only or a.rigs_only:
         return
     if a.count:
         _save_counts(rows, a)

@@ -401,7 +401,8 @@ def _depth_limits(model: LightFieldModel, z_lim) -> tuple[float, float]:
 
 def _rounds(pool: ParticlePool, setup: _Setup, info: LocateInfo,
             min_deblended: float = 0.0) -> None:
-    """Steps 3a-3e of :func:`locate_views` until no particle is added (``max_rounds``).
+    """Steps 3a-3e of :func:`locate_views` until a round adds no particle that survives
+    it (at most ``max_rounds``).
 
     ``min_deblended``: least fraction of a new particle's images that must be deblended
     disc centres (the rounds after deblending, :func:`~plenoptrack.locate.filters.
@@ -443,6 +444,11 @@ def _rounds(pool: ParticlePool, setup: _Setup, info: LocateInfo,
         # particles too weakly seen or outside the limits release their images
         filters.drop_weak(pool, frame, min_views=params.min_views,
                           depth_margin=params.depth_margin)
+        # converged when none of the round's particles survived it: the images of the
+        # dissolved ones are free again, and clustered again they would only make the
+        # same particles and lose them again
+        if not (pool.members[rows] >= 0).any():
+            break
 
 
 def _deblend(pool: ParticlePool, seg: Segmentation, views: Views, setup: _Setup,
