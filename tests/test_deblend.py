@@ -133,3 +133,30 @@ def test_deblend_nothing_to_do(scene):
     seg = segment_views(views, mm_per_px=MM_PER_PX)
     out = deblend_regions(seg, views, np.zeros(0, dtype=np.int64))
     assert len(out) == 0 and {"view", "s_mm", "t_mm", "region", "deblended"} <= set(out)
+
+
+def test_deblend_stops_when_disc_counts_keep_failing(monkeypatch):
+    """Squares, which no union of discs fits to the noise: after two and three discs,
+    four are tried (three rejected), then no more (three and four rejected in a row),
+    and no square is split."""
+    import plenoptrack.locate.deblend as deblend
+
+    img = np.ones((120, 160))
+    for k in range(6):
+        r0, c0 = 20 + 40 * (k // 3), 25 + 50 * (k % 3)
+        img[r0 - 6:r0 + 6, c0 - 6:c0 + 6] = 0.0
+    img = gaussian_filter(img, 0.8) + np.random.default_rng(0).normal(0, 0.005, img.shape)
+    views = FakeViews(img[None])
+    seg = segment_views(views, mm_per_px=MM_PER_PX, radii_mm=(0.1, 1.0))
+    tried = []
+    fit = deblend.fit_discs
+
+    def counting(rc, x, w, p0, k, **kw):
+        tried.append(k)
+        return fit(rc, x, w, p0, k, **kw)
+
+    monkeypatch.setattr(deblend, "fit_discs", counting)
+    labels = np.arange(1, len(seg.regions) + 1)
+    out = deblend_regions(seg, views, labels, radii_mm=(0.1, 1.0), max_components=6)
+    assert len(labels) == 6 and len(out) == 0
+    assert tried == [1, 2, 3, 4]

@@ -47,6 +47,12 @@ __all__ = ["RegionUnits", "deblend_candidates", "deblend_regions", "fit_discs",
            "region_units"]
 
 _CHUNK_PIXELS = 1_000_000  # regions fitted together: count x largest box, pixels
+#: A region is given no further disc once this many disc counts from three on were
+#: rejected in a row (two discs are always followed by three where they leave more than
+#: the noise: a clump of three that two discs fit badly is found there). Regions that no
+#: count fits to the noise -- on a rig whose images the disc model fits less well --
+#: otherwise went through every count up to ``max_components``.
+MAX_REJECTED_RUN = 2
 
 
 @dataclass(frozen=True)
@@ -308,13 +314,15 @@ def _deblend_chunk(seg, units, views, labels, radii_mm, max_components, gain, no
     # the best model so far: K discs replace it when they lower its residual by ``gain``
     best_k = np.ones(len(i), dtype=np.int64)
     best_sse = sse1.copy()
+    rejected = np.zeros(len(i), dtype=np.int64)  # disc counts rejected in a row
     best_p = {}
     pk, ssek, jk = p2, sse2, j2
     for k in range(2, max_components + 1):
         if k > 2:
             # one more disc where the (k-1)-disc fit (accepted or not) leaves the most
             # signal unexplained, or the pieces of a region cut in k
-            jk = np.flatnonzero((best_sse > noise_sse) & np.isfinite(ssek))
+            jk = np.flatnonzero((best_sse > noise_sse) & np.isfinite(ssek)
+                                & (rejected < MAX_REJECTED_RUN))
             if not len(jk):
                 break
             prev = pk[jk]
@@ -337,6 +345,8 @@ def _deblend_chunk(seg, units, views, labels, radii_mm, max_components, gain, no
                              r_lim, min_visible)
         best_k[ok] = k
         best_sse[ok] = ssek[ok]
+        if k > 2:  # two discs rejected say little: three may fit a clump of three
+            rejected[jk] = np.where(ok[jk], 0, rejected[jk] + 1)
         best_p[k] = pk
     rows = []
     for k in range(2, max_components + 1):
