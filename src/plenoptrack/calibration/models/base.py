@@ -236,21 +236,32 @@ class LightFieldModel(ABC):
 
     # ------------------------------------------------------------ triangulation
     def _residuals(self, x, uv, st, mask, w=None):
-        """Weighted residuals (P, V, 2); zero where ``mask`` is False."""
+        """Weighted residuals (P, V, 2); zero where ``mask`` is False (the model is
+        evaluated at the observations only)."""
         p, v = mask.shape
-        calc = self.project(np.repeat(x, v, axis=0), uv.reshape(-1, 2)).reshape(p, v, 2)
-        wm = mask if w is None else np.where(mask, w, 0.0)
-        return np.where(mask[..., None], calc - st, 0.0) * wm[..., None]
+        obs = np.flatnonzero(mask.ravel())
+        calc = self.project(x[obs // v], uv.reshape(-1, 2)[obs])
+        r = np.zeros((p * v, 2))
+        r[obs] = calc - st.reshape(-1, 2)[obs]
+        if w is not None:
+            r[obs] *= w.reshape(-1)[obs, None]
+        return r.reshape(p, v, 2)
 
     def _residual_and_jac(self, x, uv, st, mask, w=None):
+        """:meth:`_residuals` and their Jacobian (P, V, 2, 3), zero where ``mask`` is
+        False."""
         p, v = mask.shape
-        xr = np.repeat(x, v, axis=0)
-        uvr = uv.reshape(-1, 2)
-        calc, jac = self.project_and_jacobian(xr, uvr)
-        wm = mask.astype(float) if w is None else np.where(mask, w, 0.0)
-        r = np.where(mask[..., None], calc.reshape(p, v, 2) - st, 0.0) * wm[..., None]
-        j = jac.reshape(p, v, 2, 3) * wm[..., None, None]
-        return r, j
+        obs = np.flatnonzero(mask.ravel())
+        calc, jac = self.project_and_jacobian(x[obs // v], uv.reshape(-1, 2)[obs])
+        r = np.zeros((p * v, 2))
+        j = np.zeros((p * v, 2, 3))
+        r[obs] = calc - st.reshape(-1, 2)[obs]
+        j[obs] = jac
+        if w is not None:
+            wo = w.reshape(-1)[obs]
+            r[obs] *= wo[:, None]
+            j[obs] *= wo[:, None, None]
+        return r.reshape(p, v, 2), j.reshape(p, v, 2, 3)
 
     def view_sigma(self, uv: np.ndarray) -> np.ndarray | None:
         """Expected ``(s, t)`` scatter (mm, per coordinate) of an observation through
