@@ -115,6 +115,10 @@ class ParticlePool:
         Measured ``(s, t)`` of each image, mm.
     tri : Triangulated or None
         The last triangulation of each particle row (None before the first).
+    predicted : tuple of ndarray or None
+        ``(xyz, st)``: the positions ``(P, 3)`` at which each particle row was last
+        projected into every view, and the projections ``(P, n_views, 2)``, mm (kept
+        between the calls of Table 15; :func:`plenoptrack.locate.triangulate.predictions`).
     """
 
     images: pd.DataFrame
@@ -124,6 +128,7 @@ class ParticlePool:
     view_of: np.ndarray = field(init=False)
     st: np.ndarray = field(init=False)
     tri: Triangulated | None = None
+    predicted: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         self.owner = np.full(len(self.images), Owner.FREE, dtype=np.int64)

@@ -26,7 +26,7 @@ from plenoptrack.calibration import LightFieldModel
 from plenoptrack.locate.pool import NO_IMAGE, Owner, ParticlePool, Triangulated
 
 __all__ = ["AddRule", "Additions", "FrameGeometry", "attach_free", "confidence",
-           "find_missing_images", "triangulate"]
+           "find_missing_images", "predictions", "triangulate"]
 
 #: Most passes of adding missing images and re-triangulating in :func:`attach_free`.
 MAX_ADD_PASSES = 5
@@ -171,6 +171,32 @@ class Additions:
         np.add.at(pool.tri.added, self.particle, 1)
 
 
+def predictions(pool: ParticlePool, frame: FrameGeometry, rows: np.ndarray) -> np.ndarray:
+    """Projections ``(len(rows), n_views, 2)`` of particles ``rows`` (their last
+    triangulated positions) into every view, microlens plane mm.
+
+    Kept in ``pool.predicted``: a particle is projected again only when its position
+    changed since (the rounds and add passes re-triangulate a few particles at a time,
+    and Table 15 asks for all of them every time).
+    """
+    xyz = pool.tri.xyz
+    n_p, n_v = len(xyz), len(frame.uv_views)
+    at, st = pool.predicted if pool.predicted is not None else (np.zeros((0, 3)),
+                                                                  np.zeros((0, n_v, 2)))
+    if len(at) < n_p:
+        at = np.concatenate([at, np.full((n_p - len(at), 3), np.nan)])
+        st = np.concatenate([st, np.full((n_p - len(st), n_v, 2), np.nan)])
+        pool.predicted = (at, st)
+    rows = np.asarray(rows, dtype=np.int64)
+    stale = rows[~(at[rows] == xyz[rows]).all(axis=1)]
+    if len(stale):
+        st[stale] = frame.model.project(np.repeat(xyz[stale], n_v, axis=0),
+                                        np.tile(frame.uv_views, (len(stale), 1))
+                                        ).reshape(len(stale), n_v, 2)
+        at[stale] = xyz[stale]
+    return st[rows]
+
+
 def find_missing_images(pool: ParticlePool, frame: FrameGeometry, rule: AddRule
                         ) -> Additions:
     """Table 15: the free images near the predicted ``(s, t)`` of the views particles lack.
@@ -195,7 +221,7 @@ def find_missing_images(pool: ParticlePool, frame: FrameGeometry, rule: AddRule
     li, vi = np.nonzero(missing)
     if not len(li):
         return Additions.none()
-    pred = frame.model.project(tri.xyz[order[li]], frame.uv_views[vi])
+    pred = predictions(pool, frame, order)[li, vi]
     lim = np.maximum(rule.radius_mm,
                      rule.rms_factor * np.nan_to_num(tri.rms[order[li]], nan=0.0))
     taken = np.zeros(len(pool.owner), dtype=bool)
