@@ -235,10 +235,10 @@ def test_pair_on_one_line_of_sight_next_to_a_third(rig, resolution):
 
 
 def test_particle_polarity_can_be_given(rig):
-    """``particles="dark"`` locates a lone backlit sphere whatever the skewness of the
-    views says (on the 1.7 MP rig one or two spheres made the automatic guess "bright"
-    and the frame empty); ``"bright"`` finds nothing in a backlit frame; a polarity
-    outside the list is refused by name."""
+    """``particles="dark"`` locates a lone backlit sphere; so does the automatic guess
+    (one or two spheres on the 1.7 MP rig once made it "bright" and the frame empty);
+    ``"bright"`` finds nothing in a backlit frame; a polarity outside the list is
+    refused by name."""
     truth = pd.DataFrame({"x_mm": [0.3], "y_mm": [-0.2], "z_mm": [2.0],
                           "diameter_mm": [0.6]})
     img = rig.render(SphereField(truth), rays_per_pixel=16, seed=13).image
@@ -247,6 +247,9 @@ def test_particle_polarity_can_be_given(rig):
     s = score_particles(dark.particles, truth)
     assert s.n_matched == 1 and s.ghosts == 0, dark.particles
     assert dark.images.attrs["dark"] is True
+    auto = locate(img, rig.grid, rig.calibration, background=rig.white)  # the guess
+    assert auto.images.attrs["dark"] is True
+    assert score_particles(auto.particles, truth).n_matched == 1
     bright = locate(img, rig.grid, rig.calibration, background=rig.white,
                     params=LocateParams(particles="bright"))
     assert len(bright.particles) == 0

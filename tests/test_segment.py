@@ -309,3 +309,27 @@ def test_split_merged_touching_images(rig):
     assert len(got) == 4
     d, _ = cKDTree(truth).query(got)
     assert np.sum(d > 2) == 2
+
+
+def test_polarity_guess_ignores_the_border_of_the_light():
+    """A sparse frame: a few dark discs, and along the border of the light a rim of
+    deviations whose skewness is positive and that outnumber the discs' pixels (as
+    flattening leaves them on a 29 MP hexagonal frame of 40 spheres). The skewness of
+    all pixels says "bright"; the guess, from the inner pixels only, says dark, and
+    bright for the negated frame."""
+    from plenoptrack.locate.segment import POLARITY_MARGIN_PX, guess_dark
+
+    rng = np.random.default_rng(3)
+    sig = rng.normal(0.0, 0.01, (9, 120, 160)).astype(np.float32)
+    sig[:, :, :20] = np.nan  # no light on the left of every view
+    rim = (slice(None), slice(None), slice(20, 20 + POLARITY_MARGIN_PX))
+    sig[rim] += rng.choice([0.6, -0.1], size=sig[rim].shape, p=[0.3, 0.7])
+    rr, cc = np.mgrid[0:120, 0:160]
+    for r0, c0 in [(40, 80), (90, 120)]:
+        sig[:, (rr - r0) ** 2 + (cc - c0) ** 2 <= 9] -= 0.5
+    v = sig[np.isfinite(sig)].astype(float)
+    assert np.mean((v - v.mean()) ** 3) > 0  # all pixels: "bright"
+    assert guess_dark(sig) is True
+    assert guess_dark(-sig) is False
+    uv = np.column_stack([np.arange(9) - 4.0, np.zeros(9)])
+    assert guess_dark(sig, uv) is True

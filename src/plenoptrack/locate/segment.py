@@ -15,7 +15,8 @@ alone). Per view, as ``findParticleImages.m`` of Hall (2019):
 Additions to Hall (2019), each measured on the simulator (``tests/test_segment.py``):
 
 * The polarity (dark particles on a bright background, as backlit, or bright on dark) is
-  detected once for all views from the skewness of the flattened intensities.
+  detected once for all views from the skewness of the flattened intensities away from
+  the border of the light (:func:`guess_dark`).
 * A noise floor: the threshold of a view is at least ``min_snr`` robust noise standard
   deviations (1.4826 x MAD) above its background level (median). Otsu always splits a
   histogram in two, so a view with no particle would otherwise be cut through its noise;
@@ -72,8 +73,8 @@ from plenoptrack.locate import _segment_kernels as kernels
 Centroid = Literal["weighted", "binary"]
 
 __all__ = ["COLUMNS", "SPLIT_H_PX", "SPLIT_POLAR", "RegionTable", "Segmentation",
-           "find_particle_images", "flatten_views", "label_views", "region_moments",
-           "segment_views"]
+           "find_particle_images", "flatten_views", "guess_dark", "label_views",
+           "region_moments", "segment_views"]
 
 #: Columns of the table returned by :func:`find_particle_images`, in order.
 COLUMNS = [
@@ -218,7 +219,8 @@ def segment_views(
     dark : bool, optional
         True: dark particles on a bright background (backlit); False: bright particles;
         None (default): detected once for all views (negative skew of the flattened
-        intensities means dark particles).
+        intensities away from the border of the light means dark particles,
+        :func:`guess_dark`).
     centroid : {"weighted", "binary"}
         Which centroid gives ``row, col, s_mm, t_mm`` (the binarised one is always in the
         table as ``row_binary, col_binary``). ``"weighted"`` (default, the more accurate
@@ -300,10 +302,7 @@ def segment_views(
 
     sig = flatten_views(imgs, int(threshold_window_px))
     if dark is None:
-        step = max(3, int(np.sqrt(sig.size / 2e6)))  # ~2 million values suffice
-        sub = sig[:, ::step, ::step]
-        vals = sub[np.isfinite(sub)].astype(np.float64)
-        dark = bool(np.mean((vals - vals.mean()) ** 3) < 0) if len(vals) > 2 else True
+        dark = guess_dark(sig, getattr(views, "uv_mm", None))
     if dark:
         np.negative(sig, out=sig)  # particles positive
     thr = _otsu_per_view(sig)
@@ -415,6 +414,49 @@ def label_views(sig: np.ndarray, thresholds: np.ndarray) -> tuple[np.ndarray, in
     n : int
     """
     return label(np.asarray(sig, dtype=np.float32), np.asarray(thresholds, dtype=np.float32))
+
+
+#: Pixels within this many view px of a pixel without light are left out of the
+#: polarity guess (:func:`guess_dark`).
+POLARITY_MARGIN_PX = 5
+
+
+def guess_dark(sig: np.ndarray, uv_mm: np.ndarray | None = None) -> bool:
+    """Whether the particles are darker than the background: the sign of the skewness of
+    the flattened views ``sig`` (``[view, row, col]``, NaN outside the microlens array).
+
+    Only the inner pixels of the central half of the views are used: those at least
+    :data:`POLARITY_MARGIN_PX` from any pixel without light, in the views whose aperture
+    points ``uv_mm`` (n_views, 2) lie nearest the aperture centre (all views when None).
+    At the border of the light, flattening leaves deviations of both signs that
+    outnumber the particles' pixels of a sparse frame: on a 29 MP frame of 40 backlit
+    spheres they made the skewness of all pixels positive and the frame "bright".
+    """
+    sel = np.arange(len(sig))
+    if uv_mm is not None and len(uv_mm) == len(sig):
+        rho = np.hypot(*np.asarray(uv_mm, float).T)
+        sel = np.flatnonzero(rho <= np.median(rho))
+    step = max(1, int(np.sqrt(len(sel) * sig[0].size / 2e6)))  # ~2 million values suffice
+    sub = sig[sel, ::step, ::step]
+    inner = _interior(np.isfinite(sub), -(-POLARITY_MARGIN_PX // step))
+    v = sub[inner].astype(np.float64)
+    if len(v) < 3:
+        return True
+    d = v - v.mean()
+    return bool(np.dot(d * d, d) < 0)
+
+
+def _interior(valid: np.ndarray, margin: int) -> np.ndarray:
+    """Pixels of the mask ``valid`` (``[view, row, col]``) whose ``(2 margin + 1)``
+    square neighbourhood in their view is all valid (outside the view counts as
+    invalid)."""
+    k = 2 * margin + 1
+    bad = np.pad(~valid, ((0, 0), (margin, margin), (margin, margin)),
+                 constant_values=True).astype(np.int32)
+    c = np.zeros((bad.shape[0], bad.shape[1] + 1, bad.shape[2] + 1), np.int32)
+    c[:, 1:, 1:] = bad.cumsum(axis=1).cumsum(axis=2)
+    n = c[:, k:, k:] - c[:, :-k, k:] - c[:, k:, :-k] + c[:, :-k, :-k]
+    return n == 0
 
 
 def flatten_views(images: np.ndarray, window_px: int) -> np.ndarray:
