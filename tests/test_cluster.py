@@ -409,3 +409,20 @@ def test_clustering_does_not_import_sklearn():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                        timeout=600, check=True)
     assert r.stdout.strip() == "[]"
+
+
+def test_fragments_of_one_particle_merged_when_wider_than_threshold():
+    """One particle half-way between two planes, with the size threshold made too small
+    for its views' spread (the aperture given as 0.6 of the true one, as where a rig's
+    calibration departs from the nominal thin lens): k-means cuts its images into
+    fragments that are each accepted, and the fragments are merged again because their
+    union is consistent with one point."""
+    zs = np.sort(TL.z_from_alpha(ALPHAS))
+    z_mid = float(0.5 * (zs[3] + zs[4]))
+    for seed in range(4):
+        df, _ = synthetic(1, seed=seed, z=(z_mid, z_mid))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            res = cluster_particle_images(df, alphas=ALPHAS, aperture_mm=0.6 * D)
+        assert res.n_particles == 1 and res.n_merged_fragments >= 1, seed
+        assert res.n_unassigned == 0

@@ -354,8 +354,10 @@ def cluster_particle_images(
     plane_arr = np.asarray(cluster_plane, dtype=np.int64)
     lab = raw_label.copy()
     if n_cl > 1:
+        tol_of = None if fit_tol is None else np.maximum(thr * fit_tol, fit_floor_mm)
         res.n_merged_fragments = _merge_fragments(lab, plane_arr, view, n_views, u, v, s, t,
-                                                  a, thr, aperture_mm)
+                                                  a, thr, aperture_mm, tol_of=tol_of,
+                                                  min_views=min_views)
     if n_cl:
         sel = np.flatnonzero(lab >= 0)
         sp, tp = project_to_plane(u[sel], v[sel], s[sel], t[sel], a[plane_arr[lab[sel]]])
@@ -580,15 +582,21 @@ def _merge_split(members, cx, cy, xs, ys, T):
 
 
 def _merge_fragments(lab, plane_arr, view, n_views, u, v, s, t, alphas, thr, aperture_mm,
-                     max_overlap=0.2):
+                     max_overlap=0.2, tol_of=None, min_views=1):
     """Merge accepted clusters that are fragments of one particle; returns how many.
 
     k-means can cut the images of one particle in two, each part tight enough (and seen
     in enough views) to be accepted, at the same or at different planes. Two clusters
     are merged when they share few views (at most ``max_overlap`` of the smaller one's)
-    and their union is smaller than ``T`` at some plane (i.e. it is one particle). ``lab``
-    (cluster numbers, -1 none) is updated in place; ``plane_arr`` keeps the plane of the
-    surviving (larger) cluster."""
+    and their union is one particle: smaller than ``T`` at some plane, or (``tol_of``,
+    the consistency tolerance of each plane, mm) at least 90 % of it consistent with one
+    point by the test the clusters were accepted by (:func:`_consistent_core`, at the
+    larger tolerance of their two planes). The second test catches the particles whose
+    images at the nearest plane spread wider than ``T`` -- the planes' thin-lens spacing
+    is nominal, and on a rig whose calibration departs from it (the rectangular M -0.4
+    bench rig, particles near the ends of the depth range) such particles were cut in
+    halves that were both dropped. ``lab`` (cluster numbers, -1 none) is updated in
+    place; ``plane_arr`` keeps the plane of the surviving (larger) cluster."""
     n_cl = len(plane_arr)
     sel = np.flatnonzero(lab >= 0)
     members = [[] for _ in range(n_cl)]
@@ -622,6 +630,11 @@ def _merge_fragments(lab, plane_arr, view, n_views, u, v, s, t, alphas, thr, ape
             if math.sqrt(float(d2.max())) < thr[p]:
                 fits = True
                 break
+        if not fits and tol_of is not None:
+            # the union is one point's images by the consistency test of the clusters
+            tol = float(max(tol_of[plane_arr[ri]], tol_of[plane_arr[rj]]))
+            core = _consistent_core(mem, mem, u, v, s, t, view, tol, min_views)
+            fits = len(core) >= 0.9 * len(mem)
         if not fits:
             continue
         keep, drop = (ri, rj) if len(members[ri]) >= len(members[rj]) else (rj, ri)
