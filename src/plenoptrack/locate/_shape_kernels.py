@@ -38,29 +38,31 @@ def patch_kernel(images, view_idx, n_used, node_col, node_row, half, start,
         n = 2 * k + 1
         nu = n_used[p]
         need = max(min_frac * nu, 1e-9)
+        ly = np.empty(3)
+        lx = np.empty(3)
+        w = np.empty(9)  # the 3 x 3 nodes' weights at one patch pixel (all views)
         for i in range(n):
             eta = (i - k) / k if k > 0 else 0.0
-            ly0 = 0.5 * eta * (eta - 1.0)
-            ly1 = 1.0 - eta * eta
-            ly2 = 0.5 * eta * (eta + 1.0)
+            ly[0] = 0.5 * eta * (eta - 1.0)
+            ly[1] = 1.0 - eta * eta
+            ly[2] = 0.5 * eta * (eta + 1.0)
             for j in range(n):
                 xi = (j - k) / k if k > 0 else 0.0
-                lx0 = 0.5 * xi * (xi - 1.0)
-                lx1 = 1.0 - xi * xi
-                lx2 = 0.5 * xi * (xi + 1.0)
+                lx[0] = 0.5 * xi * (xi - 1.0)
+                lx[1] = 1.0 - xi * xi
+                lx[2] = 0.5 * xi * (xi + 1.0)
+                for a in range(3):
+                    for b in range(3):
+                        w[a * 3 + b] = ly[a] * lx[b]
                 num = 0.0
                 den = 0.0
                 for q in range(nu):
                     m = view_idx[p, q]
                     x = 0.0
                     y = 0.0
-                    for a in range(3):
-                        wa = ly0 if a == 0 else (ly1 if a == 1 else ly2)
-                        for b in range(3):
-                            wb = lx0 if b == 0 else (lx1 if b == 1 else lx2)
-                            w = wa * wb
-                            x += w * node_col[p, q, a * 3 + b]
-                            y += w * node_row[p, q, a * 3 + b]
+                    for c in range(9):
+                        x += w[c] * node_col[p, q, c]
+                        y += w[c] * node_row[p, q, c]
                     nn, dd = bilinear_acc(images, m, x, y, 1.0)
                     if dd > 0.5:  # most of the bilinear footprint is valid
                         num += nn / dd
