@@ -1,8 +1,13 @@
 """How the cost of ``locate`` grows with depth range, density and sphere size (issue 16 item 1).
 
-The M = -0.5 hexagonal rigs of ``bench_locate.py`` (``rig1600``: 1600 x 1064 px,
-``rig6600``: 6600 x 4400 px; both with radial distortion k1 = 0.05, tilt (3, -2) deg and
-a DLFC over z = -10 .. 10 mm, cached under ``/tmp/plenoptrack_bench_locate``). Each case
+The rigs (``--list`` prints them; made once, calibrated and cached under
+``/tmp/plenoptrack_bench_locate/<rig>``): ``hex1600`` / ``hex6600``, the M = -0.5 hexagonal
+optics of ``bench_locate.py`` (1600 x 1064 / 6600 x 4400 px, radial distortion k1 = 0.05,
+tilt (3, -2) deg) with a DLFC fitted on 11 dot cards over the whole depth of the cases,
+z = -13 .. 13 mm; ``rect1600`` / ``rect6600``, a second rig (rectangular microlens array
+turned 0.8 deg, M = -0.4, k1 = -0.03, tilt (2, 1.5) deg, cards over -13 .. 13 mm); and
+``rig1600`` / ``rig6600``, the rigs of ``bench_locate.py`` (cards over -10 .. 10 mm) on
+which this benchmark first ran (its cases by name, e.g. ``1600_n40_z13``). Each case
 is one frame of backlit spheres (``random_spheres``, centres uniform in a box over the
 field and ``|z| <= zmax``, diameters uniform in a range), rendered once with the rig's
 pose (16 rays per pixel at 1.7 MP, 4 at 29 MP) and cached as a TIFF under
@@ -22,18 +27,20 @@ candidates and the discs they gave, and from the truth the fraction of particle 
 that overlap another in their view); yield, ghosts, mean and sigma z (mm and / dz)
 against the truth (:func:`plenoptrack.evaluate.score_particles`).
 
-Cases (``--list`` prints them): on 1.7 MP the depth sweep (40 spheres, |z| <= 4, 8,
+Cases (``--list`` prints them): on ``hex1600`` the depth sweep (40 spheres, |z| <= 4, 8,
 13 mm), the density sweep (20, 40, 80 spheres, |z| <= 13 mm) and the size sweep (40
-spheres, |z| <= 13 mm, 0.5-0.7 and 1.0-1.2 mm); on 29 MP the density sweep (40, 100, 250,
-500 spheres, |z| <= 13 mm) and the depth sweep at 500 spheres (|z| <= 4, 8 mm). Diameters
-0.5-1.2 mm unless the case says otherwise.
+spheres, |z| <= 13 mm, 0.5-0.7 and 1.0-1.2 mm); on ``hex6600`` the density sweep (40, 100,
+250, 500 spheres, |z| <= 13 mm) and the depth sweep at 500 spheres (|z| <= 4, 8 mm); on the
+second rig the issue's two target cases (40 spheres on 1.7 MP, 500 on 29 MP, |z| <= 13 mm).
+Diameters 0.5-1.2 mm unless the case says otherwise.
 
 Usage::
 
     python benchmarks/bench_locate_scaling.py [--small] [--cases NAME ...] [--reps 2]
     python benchmarks/bench_locate_scaling.py --count [--small] [--cases NAME ...]
-    python benchmarks/bench_locate_scaling.py --cases 6600_n500_z13 --set max_rounds=2
-    python benchmarks/bench_locate_scaling.py --profile 1600_n80_z13 [--top 30]
+    python benchmarks/bench_locate_scaling.py --cases hex6600_n500_z13 --set max_rounds=2
+    python benchmarks/bench_locate_scaling.py --profile hex1600_n80_z13 [--top 30]
+    python benchmarks/bench_locate_scaling.py --rigs-only   # make the rigs (~25 min once)
 
 ``--count`` makes one untimed call per case with the steps that repeat per round counted
 (calls of ``find_missing_images`` and ``triangulate``, the predictions and rows they
@@ -44,7 +51,8 @@ cProfile and prints the functions of largest cumulative and own time (not saved)
 Run time (2 cores, quiet machine, frames cached, ``--reps 2``): ``--small`` about 40 s,
 the complete run about 4 min (29 MP: 10-25 s per case and the warm-up); ``--count`` about
 1.5 min. Rendering the frames the first time: about 2 s per 1.7 MP frame and 7 s per
-29 MP frame; the 29 MP rig, when not cached, takes many minutes to calibrate.
+29 MP frame; a 29 MP rig, when not cached, takes about 11 minutes to render and calibrate,
+a 1.7 MP one under a minute.
 
 Results: printed, and saved to ``benchmarks/results/locate_scaling.json`` by the complete
 run; ``--small`` adds ``_small``, ``--cases`` ``_cases`` and ``--set`` ``_set`` to the name;
@@ -321,6 +329,11 @@ def run_case(case: Case, grid, cal, wf, reps: int, params: LocateParams) -> dict
     s_rng = score_particles(r.particles, truth[in_range].reset_index(drop=True))
     mag = cam.main_lens.magnification
     ovl, clean_mean = _overlap_fraction(truth, cal.model, views.uv_mm, mag)
+    # ... and of those the spheres whose image is clear of every other sphere's in at
+    # least min_views views (resolvable by any per-view segmentation)
+    resolvable = in_range & (clean_views(truth, cal.model, views.uv_mm, magnification=mag)
+                             >= params.min_views)
+    s_res = score_particles(r.particles, truth[resolvable].reset_index(drop=True))
     rounds = info.rounds
     im = r.images
     deb = im["deblended"].to_numpy(bool) if "deblended" in im else np.zeros(len(im), bool)
@@ -342,6 +355,7 @@ def run_case(case: Case, grid, cal, wf, reps: int, params: LocateParams) -> dict
         "overlap_fraction": ovl, "mean_clean_views": clean_mean,
         "n_in_field": int(in_field.sum()), "yield": s.yield_, "yield_in_field": s_in.yield_,
         "n_in_range": int(in_range.sum()), "yield_in_range": s_rng.yield_,
+        "n_resolvable": int(resolvable.sum()), "yield_resolvable": s_res.yield_,
         "z_limits_mm": [z_lo - tol, z_hi + tol],
         "ghosts": s.ghosts, "mean_dz_mm": s.summary["mean_dz_mm"],
         "sigma_z_mm": s.summary["sigma_z_mm"],
@@ -433,7 +447,8 @@ def _print(row: dict) -> None:
           f"deblend {row['n_deblend_candidates']} -> {row['n_regions_split']} split -> "
           f"{row['n_deblended_images']} discs; yield "
           f"{row['yield']:.3f} (in field {row['yield_in_field']:.3f}, in field and depth "
-          f"limits {row['yield_in_range']:.3f}), ghosts "
+          f"limits {row['yield_in_range']:.3f}, resolvable {row['yield_resolvable']:.3f} of "
+          f"{row['n_resolvable']}), ghosts "
           f"{row['ghosts']:.3f}, sigma z {row['sigma_z_dz']:.3f} dz", flush=True)
 
 
@@ -569,7 +584,8 @@ def _save(rows: list[dict], rigs: dict, a, maxrss: float) -> None:
                                  rnd(1e3 * r["t_s"] / max(r["n_images"], 1), 3)])
         a_rows.append(lab[:1] + [r["n_in_field"], r["n_in_range"], r["n_particles"],
                                  rnd(r["yield"], 3), rnd(r["yield_in_field"], 3),
-                                 rnd(r["yield_in_range"], 3), rnd(r["ghosts"], 3),
+                                 rnd(r["yield_in_range"], 3), r["n_resolvable"],
+                                 rnd(r["yield_resolvable"], 3), rnd(r["ghosts"], 3),
                                  rnd(r["mean_dz_mm"], 4), rnd(r["sigma_z_mm"], 4),
                                  rnd(r["sigma_z_dz"], 4), r["n_dz_outliers"]])
     lab_cols = ["case", "frame_px", "spheres", "zmax_mm", "diameter_mm"]
@@ -595,14 +611,16 @@ def _save(rows: list[dict], rigs: dict, a, maxrss: float) -> None:
                        "ms_per_image"], c_rows),
                 table("Against the truth: yield over all spheres, over those in the field "
                       "(>= 10 views hold the whole image) and over those in the field and "
-                      "within the depth limits locate accepts (the DLFC's -10 .. 10 mm grown "
-                      "by depth_margin: |z| <= 10.4 mm), ghosts, mean and sigma z "
-                      "(|dz| > 0.3 dz: outliers)",
+                      "within the depth limits locate accepts (the DLFC's calibrated range "
+                      "grown by depth_margin: |z| <= 13.5 mm on the hex and rect rigs, "
+                      "10.4 mm on rig1600 / rig6600), and over those of them clear of "
+                      "every other sphere's image in >= min_views views (resolvable), "
+                      "ghosts, mean and sigma z (|dz| > 0.3 dz: outliers)",
                       ["case", "in_field", "in_range", "found", "yield", "yield_in_field",
-                       "yield_in_range", "ghosts",
+                       "yield_in_range", "resolvable", "yield_resolvable", "ghosts",
                        "mean_dz_mm", "sigma_z_mm", "sigma_z_dz", "dz_outliers"], a_rows)],
-        notes=[f"rigs of bench_locate.py ({', '.join(f'{k}: {v}' for k, v in rigs.items())}), "
-               f"k1 0.05, tilt (3, -2) deg; frames cached under {SCALING}",
+        notes=[f"rigs: {'; '.join(f'{k}: {v}' for k, v in rigs.items())}; frames cached "
+               f"under {SCALING}",
                f"LocateParams changed: {', '.join(a.set) or 'none (defaults)'}",
                f"{a.reps} timed call(s) per case after one warm-up call per rig; freed memory "
                f"retained (as the CLI); process ru_maxrss {maxrss:.0f} MiB",
