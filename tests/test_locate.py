@@ -403,3 +403,22 @@ def test_low_magnification_rectangular_rig():
         assert abs(m["mean_dz_mm"]) <= 0.02 * res.dz_mm, (centroid, m)
         assert m["sigma_z_mm"] <= 0.05 * res.dz_mm, (centroid, m)
         assert max(m["sigma_x_mm"], m["sigma_y_mm"]) <= 0.1 * res.dx_mm, (centroid, m)
+
+
+def test_images_touching_another_particle_released(rig):
+    """Two pairs of spheres 0.5 mm apart in-plane at depths 4-5 mm apart: their images
+    touch in some views. Those images (not deblended) are taken from their particles and
+    retired (``superseded``, not unassigned) where a particle keeps enough views; every
+    sphere is found within 0.05 dz."""
+    truth = pd.DataFrame({"x_mm": [-1.0, -0.5, 1.5, 2.0], "y_mm": [0.0, 0.1, -1.0, -0.9],
+                          "z_mm": [-3.0, 2.0, 4.0, -1.0], "diameter_mm": [0.8, 0.8, 0.9, 0.7]})
+    img = rig.render(SphereField(truth), rays_per_pixel=16, seed=5).image
+    res = locate(img, rig.grid, rig.calibration, background=rig.white)
+    s = score_particles(res.particles, truth)
+    assert s.n_matched == 4 and s.ghosts == 0
+    dz = rig.camera.resolution().dz_mm
+    assert np.abs(s.errors["dz_mm"]).max() < 0.05 * dz
+    assert res.info.n_overlap_released >= 1
+    assert (res.particles["n_views"] >= LocateParams().min_views).all()
+    im = res.images
+    assert res.info.n_unassigned == int(((im.particle < 0) & ~im.superseded).sum())

@@ -13,7 +13,9 @@ are retired) and returns what it removed; its tuned constants are
   RMS far above the frame's);
 * :func:`drop_merged_ghosts` -- virtual particles triangulated from the merged images of
   other particles;
-* :func:`drop_duplicates` -- one particle measured twice.
+* :func:`drop_duplicates` -- one particle measured twice;
+* :func:`release_overlapped` -- not a rejection: the images a particle shares with
+  another's image leave it, where it keeps enough views without them.
 
 A rule works on the *live* particles (rows with images and, where it says so, a
 position); the others are left as they are.
@@ -32,11 +34,11 @@ import warnings
 import numpy as np
 from scipy.spatial import cKDTree
 
-from plenoptrack.locate.pool import ParticlePool
-from plenoptrack.locate.triangulate import FrameGeometry
+from plenoptrack.locate.pool import NO_IMAGE, Owner, ParticlePool
+from plenoptrack.locate.triangulate import FrameGeometry, triangulate
 
 __all__ = ["drop_duplicates", "drop_fragments", "drop_inconsistent", "drop_merged_ghosts",
-           "drop_weak"]
+           "drop_weak", "release_overlapped"]
 
 
 def drop_weak(pool: ParticlePool, frame: FrameGeometry, *, min_views: int,
@@ -308,6 +310,69 @@ def drop_duplicates(pool: ParticlePool, frame: FrameGeometry, *, magnification: 
         # particles (discs fitted over both): retired, not offered to the survivor
         pool.dissolve(live[weak:weak + 1], retire=mixed)
     return int(gone.sum())
+
+
+def release_overlapped(pool: ParticlePool, frame: FrameGeometry, *, magnification: float,
+                       min_views: int) -> int:
+    """Take from each particle its images that touch another particle's image, where it
+    keeps at least ``min_views`` views without them, and triangulate it again.
+
+    Where two particles' images touch in a view, thresholding gives one region; a region
+    that is not deblended (disc-like enough, or a fit that kept one disc) has its centroid
+    between the two, and the particle that holds it is pulled towards the other: on the
+    29 MP frame of 500 spheres over |z| <= 13 mm those images made most of the depth
+    outliers. Two images touch when the particles' predicted centres in the view lie
+    closer than the sum of their median image radii. Deblended disc centres are kept
+    (they measure their own particle). The images taken are retired: a merged image
+    measures neither particle.
+
+    Parameters
+    ----------
+    pool : ParticlePool
+        Live particles (images and a position) are examined, when there are at least 2.
+    frame : FrameGeometry
+        Model and views.
+    magnification : float
+        Nominal magnification (object -> microlens-plane radii).
+    min_views : int
+        ``LocateParams.min_views``: views a particle must keep.
+
+    Returns
+    -------
+    int
+        The number of particles triangulated again.
+    """
+    if pool.tri is None:
+        return 0
+    live, pred, r_p, _ = _live_predictions(pool, frame, magnification)
+    if len(live) < 2:
+        return 0
+    touch = np.zeros(pred.shape[:2], dtype=bool)
+    reach = 2.0 * float(np.nanmax(r_p)) if np.isfinite(r_p).any() else 0.0
+    for v in range(frame.n_views):
+        idx = np.flatnonzero(np.isfinite(pred[:, v]).all(axis=1) & np.isfinite(r_p))
+        if len(idx) < 2:
+            continue
+        pairs = cKDTree(pred[idx, v]).query_pairs(reach, output_type="ndarray")
+        if not len(pairs):
+            continue
+        a, b = idx[pairs[:, 0]], idx[pairs[:, 1]]
+        hit = np.hypot(*(pred[a, v] - pred[b, v]).T) < r_p[a] + r_p[b]
+        touch[a[hit], v] = True
+        touch[b[hit], v] = True
+    m = pool.members[live]
+    held = m >= 0
+    deblended = pool.images["deblended"].to_numpy(bool)
+    release = touch & held & ~np.where(held, deblended[np.maximum(m, 0)], False)
+    rows = np.flatnonzero(release.any(axis=1) & ((held & ~release).sum(axis=1) >= min_views))
+    if not len(rows):
+        return 0
+    li, vi = np.nonzero(release[rows])
+    img = m[rows[li], vi]
+    pool.owner[img] = Owner.RETIRED
+    pool.members[live[rows[li]], vi] = NO_IMAGE
+    triangulate(pool, frame, live[rows], min_views=min_views)
+    return len(rows)
 
 
 def _live_predictions(pool: ParticlePool, frame: FrameGeometry, magnification: float):

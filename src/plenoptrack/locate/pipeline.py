@@ -139,6 +139,9 @@ class LocateInfo:
         Particles dissolved by :func:`~plenoptrack.locate.filters.drop_inconsistent`,
         :func:`~plenoptrack.locate.filters.drop_merged_ghosts` and
         :func:`~plenoptrack.locate.filters.drop_duplicates`.
+    n_overlap_released : int
+        Particles triangulated again without their images that touch another particle's
+        (:func:`~plenoptrack.locate.filters.release_overlapped`).
     rounds : list of ClusterRound
         The clustering passes, in order.
     cluster_warnings : list of str
@@ -165,6 +168,7 @@ class LocateInfo:
     n_inconsistent_removed: int = 0
     n_merged_ghosts_removed: int = 0
     n_duplicates_removed: int = 0
+    n_overlap_released: int = 0
     rounds: list[ClusterRound] = field(default_factory=list)
     cluster_warnings: list[str] = field(default_factory=list)
     warnings: list[str] = field(default_factory=list)
@@ -207,7 +211,8 @@ class LocateResult:
         ``res_s_mm, res_t_mm`` (calculated - measured, mm), ``deblended`` (a disc of a
         merged region, :mod:`plenoptrack.locate.deblend`; ``region`` is then the merged
         region's label), ``superseded`` (a merged region's own image, replaced by its
-        discs, or a disc of a particle dissolved as a mixture of two: a measurement of no
+        discs, a disc of a particle dissolved as a mixture of two, or an image that
+        touched another particle's and was taken from its particle: a measurement of no
         single particle).
     info : LocateInfo
         Optics, counts and timings.
@@ -498,6 +503,8 @@ def _reject(pool: ParticlePool, setup: _Setup, info: LocateInfo) -> None:
     if info.n_duplicates_removed:  # the survivor may take its double's images
         info.n_images_added += attach_free(pool, frame, setup.add,
                                            min_views=params.min_views)
+    info.n_overlap_released = filters.release_overlapped(
+        pool, frame, magnification=params.magnification, min_views=params.min_views)
 
 
 def _tables(pool: ParticlePool, keep: np.ndarray, frame: FrameGeometry, views: Views,
