@@ -292,6 +292,131 @@ def test_order_4_dlfc_removes_the_distortion_depth_bowl(rig_a):
     assert _rms(dzs[1]) < 0.7 * _rms(dzs[0])
 
 
+def _analytic_obs(zs, seed: int) -> pd.DataFrame:
+    """Dot observations of an analytic distorted light field (thin lens, radial distortion
+    of the object point) with 0.5 um noise and 0.2 % gross mis-detections (+50 um)."""
+    from plenoptrack.camera import ThinLens
+
+    lens = ThinLens(105.0, -0.5)
+    rng = np.random.default_rng(seed)
+    g = np.arange(-8.0, 8.0 + 1e-9, 0.8)
+    du = np.array([(a, b) for a in range(-5, 6) for b in range(-5, 6) if a * a + b * b < 30.25])
+    uv_v = -du * 2.34
+    rows = [(k, x, y, z, u, v) for k, z in enumerate(zs) for x in g for y in g
+            for u, v in uv_v]
+    p, x, y, z, u, v = np.array(rows).T
+    scale = 1 + 2e-4 * (x**2 + y**2)
+    s, t = lens.object_to_lightfield(x * scale, y * scale, z, u, v)
+    st = np.column_stack([s, t]) + rng.normal(scale=5e-4, size=(len(s), 2))
+    st[rng.choice(len(s), len(s) // 500, replace=False), 0] += 0.05
+    return pd.DataFrame({"plane": p.astype(int), "X_mm": x, "Y_mm": y, "Z_mm": z, "u_mm": u,
+                         "v_mm": v, "s_mm": st[:, 0], "t_mm": st[:, 1]})
+
+
+def test_leave_one_plane_out_refits_from_summed_equations_match_fit_model(rig_a):
+    """The DLFC refits of the held-out checks and of the order selection solve per-plane
+    normal equations summed once (``PlaneFits``): the same model as ``fit_model`` of the
+    table without the plane -- the same function to rounding, the same robust re-fit
+    (that drops the spoiled observations), volume and noise table; and the held-out
+    table of a rendered rig is that of refits of the rows."""
+    from plenoptrack.calibration.diagnostics import _without_plane, heldout_errors
+    from plenoptrack.calibration.models.fitting import PlaneFits
+
+    obs = _analytic_obs(np.linspace(-10.0, 10.0, 7), seed=0)
+    fits = PlaneFits(obs, 4)
+    xyz, uv = obs[["X_mm", "Y_mm", "Z_mm"]].to_numpy(), obs[["u_mm", "v_mm"]].to_numpy()
+    for k, order in ((3, 3), (2, 4), (0, 3)):
+        ref = fit_model(_without_plane(obs, k), "dlfc", order=order)
+        got = fits.fit_without([k], order)
+        assert ref.n_dropped > 0 and got.n_dropped == ref.n_dropped
+        np.testing.assert_allclose(got.project(xyz, uv), ref.project(xyz, uv), rtol=0,
+                                   atol=1e-9)
+        np.testing.assert_array_equal(got.volume, ref.volume)
+        np.testing.assert_allclose(got.noise, ref.noise, rtol=1e-9)
+        np.testing.assert_allclose(got.poly.rms, ref.poly.rms, rtol=1e-9)
+    with pytest.raises(PlenoptrackError, match="more than 5 target depths"):
+        fits.fit_without([0, 1, 2], 4)
+    # the calibration itself from the summed equations: fit_model's model, normalised
+    # as it normalises (the same coefficients and condition number to rounding)
+    for order in (3, 4):
+        ref = fit_model(obs, "dlfc", order=order)
+        got = fit_model(obs, "dlfc", order=order, fits=fits)
+        assert got.n_dropped == ref.n_dropped > 0
+        np.testing.assert_array_equal(got.poly.in_centre, ref.poly.in_centre)
+        np.testing.assert_array_equal(got.poly.in_scale, ref.poly.in_scale)
+        np.testing.assert_allclose(got.poly.coef, ref.poly.coef, rtol=0, atol=1e-9)
+        assert got.condition_number == pytest.approx(ref.condition_number, rel=1e-9)
+        np.testing.assert_array_equal(got.volume, ref.volume)
+        np.testing.assert_allclose(got.noise, ref.noise, rtol=1e-9)
+        np.testing.assert_allclose(got.poly.rms, ref.poly.rms, rtol=1e-9)
+    # observations that no longer span the table's ranges normalise otherwise: refused
+    assert not fits._same_ranges(ref.volume * 0.5, np.zeros(0, dtype=np.int64))
+    # the held-out table of a rendered rig against refits of the rows themselves
+    obs = rig_a.obs
+    fast, _ = heldout_errors(obs, "dlfc", order=3, max_dots=None)
+    slow = []
+    for k in range(1, len(rig_a.zs) - 1):
+        m = fit_model(_without_plane(obs, k), "dlfc", order=3)
+        _, truth, uv_k, st_k = dot_table(obs[obs.plane == k])
+        e = m.triangulate_many(uv_k, st_k).xyz - truth
+        slow.append(np.sqrt(np.mean(e**2, axis=0)))
+    np.testing.assert_allclose(fast[["rms_x_mm", "rms_y_mm", "rms_z_mm"]].to_numpy(),
+                               np.array(slow), rtol=1e-6)
+
+
+def _dot_table_by_pandas(obs: pd.DataFrame, min_views: int = 5):
+    """The grouping of ``dot_table`` by pandas (its earlier implementation)."""
+    views = np.sort(obs.view.unique())
+    col = np.full(views.max() + 1, -1, dtype=np.int64)
+    col[views] = np.arange(len(views))
+    g = obs.groupby(["plane", "i", "j"], sort=True)
+    sizes = g.size()
+    sizes = sizes[sizes >= min_views]
+    keys = list(sizes.index)
+    pid = pd.Series(np.arange(len(keys)), index=sizes.index)
+    sel = obs.set_index(["plane", "i", "j"]).loc[sizes.index].reset_index()
+    p = pid.loc[pd.MultiIndex.from_frame(sel[["plane", "i", "j"]])].to_numpy()
+    v = col[sel.view.to_numpy()]
+    uv = np.full((len(keys), len(views), 2), np.nan)
+    st = np.full_like(uv, np.nan)
+    uv[p, v] = sel[["u_mm", "v_mm"]].to_numpy()
+    st[p, v] = sel[["s_mm", "t_mm"]].to_numpy()
+    truth = sel.groupby(["plane", "i", "j"], sort=True)[["X_mm", "Y_mm", "Z_mm"]].first()
+    return keys, truth.to_numpy(float), uv, st
+
+
+def test_dot_table_groups_the_observations_as_pandas_does(rig_a):
+    """``dot_table`` (one sort of integer keys) against a pandas group-by: the same dots,
+    in the same order, with the same views and known positions."""
+    obs = rig_a.obs
+    rng = np.random.default_rng(2)
+    for sub in (obs, obs[obs.plane == 3], obs.iloc[rng.permutation(len(obs))[:20000]]):
+        for min_views in (5, 40):
+            got, want = dot_table(sub, min_views), _dot_table_by_pandas(sub, min_views)
+            assert [tuple(map(int, k)) for k in got[0]] == [tuple(map(int, k))
+                                                             for k in want[0]]
+            for a, b in zip(got[1:], want[1:], strict=True):
+                np.testing.assert_array_equal(a, b)
+
+
+def test_noise_table_is_the_median_by_aperture_ring():
+    """The noise table's per-ring medians against a pandas group-by."""
+    from plenoptrack.calibration.models.fitting import _noise_of_residuals
+
+    rng = np.random.default_rng(1)
+    du = np.array([(a, b) for a in range(-3, 4) for b in range(-3, 4) if a * a + b * b < 10])
+    uv = (du * 2.34)[rng.integers(0, len(du), 5001)]
+    res = rng.normal(scale=1e-3, size=(5001, 2))
+    res[uv[:, 0] == 0] = 0.0  # a ring of exact fits is left out ...
+    rho = np.round(np.hypot(uv[:, 0], uv[:, 1]), 6)
+    g = pd.DataFrame({"rho": np.repeat(rho, 2), "r": np.abs(res).ravel()}).groupby(
+        "rho").r.median() * 1.4826
+    g = g[g > 0]
+    got = _noise_of_residuals(res, uv)
+    np.testing.assert_array_equal(got, np.column_stack([g.index.to_numpy(float),
+                                                        g.to_numpy(float)]))
+
+
 # ----------------------------------------------------------------------------- indices
 
 

@@ -129,3 +129,49 @@ def test_per_view_reduction_matches_full_evaluation():
     np.testing.assert_allclose(j_red, j_full, atol=1e-12)
     v2, j2 = cal.project_and_jacobian(head, tail)  # the path triangulation takes
     np.testing.assert_allclose(v2, v_full, atol=1e-12)
+
+
+def test_normal_equations_by_grouped_moments_match_the_design_matrix():
+    """The normal equations of a fit, per block of rows, summed by grouped moments (the
+    trailing inputs take few values, as a DLFC's (Z, u, v)) and directly in chunks, are
+    A^T W A and A^T W y of the full design matrix to rounding."""
+    from plenoptrack.calibration.models._polynomial_kernels import design_matrix
+    from plenoptrack.calibration.models.normal_equations import normal_equations
+
+    rng = np.random.default_rng(3)
+    n, n_blocks = 20_000, 4
+    blocks = np.sort(rng.integers(0, n_blocks, n))
+    view = rng.integers(0, 25, n)
+    q = np.column_stack([rng.uniform(-1, 1, (n, 2)), np.linspace(-1, 1, n_blocks)[blocks],
+                         rng.uniform(-1, 1, (25, 2))[view]])
+    y = rng.normal(size=(n, 2))
+    w = rng.uniform(0.5, 2.0, n)
+    for order in (3, 4):
+        e = exponents(5, order)
+        a = design_matrix(q, e)
+        ref_a = np.stack([(a[blocks == b] * w[blocks == b, None]).T @ a[blocks == b]
+                          for b in range(n_blocks)])
+        ref_y = np.stack([(a[blocks == b] * w[blocks == b, None]).T @ y[blocks == b]
+                          for b in range(n_blocks)])
+        for tail_from in (2, 3, None):  # grouped: two free inputs, three; direct
+            ata, aty = normal_equations(q, y, e, blocks=blocks, n_blocks=n_blocks,
+                                        tail_from=tail_from, weights=w)
+            np.testing.assert_allclose(ata, ref_a, rtol=0, atol=1e-12 * np.abs(ref_a).max())
+            np.testing.assert_allclose(aty, ref_y, rtol=0, atol=1e-12 * np.abs(ref_y).max())
+
+
+def test_fit_from_normal_equations_matches_a_least_squares_solve_of_the_rows():
+    """Polynomial.fit (normal equations in bounded memory) against NumPy's SVD
+    least-squares solve of the whole design matrix: the same DLFC to rounding."""
+    from plenoptrack.calibration.models._polynomial_kernels import design_matrix
+
+    xyz, uv = _dot_cards(np.arange(-20, 21, 5.0))
+    st = _distorted_lightfield(xyz, uv)
+    for order in (3, 4):
+        cal = DLFC.fit(xyz, uv, st, order=order)
+        x = np.column_stack([xyz, uv])
+        a = design_matrix(np.ascontiguousarray(cal.poly.normalise(x)), cal.poly.exps)
+        coef, *_ = np.linalg.lstsq(a, st, rcond=None)
+        np.testing.assert_allclose(cal.poly.coef, coef, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(cal.poly.rms, np.sqrt(np.mean((a @ coef - st) ** 2, axis=0)),
+                                   rtol=1e-6)

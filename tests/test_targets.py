@@ -219,3 +219,111 @@ def test_detect_target_errors_name_the_view(rig):
         find_dots(np.zeros((20, 20)), method="nope")
     with pytest.raises(PlenoptrackError, match="at least 4"):
         associate_grid(np.zeros((2, 2)))
+
+
+def test_region_boxes_match_scipy_ndimage(frontal):
+    """The boxes, areas and mask flags of the labelled regions from one sort of their
+    pixels are those of ``scipy.ndimage.find_objects``, ``numpy.bincount`` and
+    ``scipy.ndimage.maximum``."""
+    from scipy import ndimage
+
+    from plenoptrack._shared.regions import label
+    from plenoptrack.calibration.targets import region_boxes
+
+    views, _ = frontal
+    img = -views.images[views.view_index(0.0, 0.0)].astype(np.float64)
+    img[:40, :25] = np.nan  # an invalid corner
+    valid = np.isfinite(img)
+    lab, n = label(np.where(valid, img, np.nan)[None], [np.nanpercentile(img, 85)])
+    lab = lab[0]
+    mask = ~valid | (np.arange(img.shape[1])[None, :] % 7 == 0)
+    bbox, area, hit = region_boxes(lab, n, mask)
+    assert n > 30
+    want = np.array([(o[0].start, o[1].start, o[0].stop, o[1].stop)
+                     for o in ndimage.find_objects(lab)])
+    np.testing.assert_array_equal(bbox, want)
+    np.testing.assert_array_equal(area, np.bincount(lab.ravel(), minlength=n + 1)[1:])
+    np.testing.assert_array_equal(hit, ndimage.maximum(mask, lab, np.arange(1, n + 1))
+                                  .astype(bool))
+
+
+def test_weighted_centroid_kernel_flags_the_partial_dots_as_a_dilation_does(rig):
+    """The compiled weighted-centroid kernel flags a dot partial when a pixel within
+    grow_px + 1 cityblock steps is invalid or beyond the frame: the regions that the
+    invalid pixels and the frame dilated by scipy.ndimage.binary_dilation touch. An outer
+    view (NaN beyond the microlens array) and invalid blocks put many dots at the edge."""
+    from plenoptrack._shared.regions import label
+    from plenoptrack._shared.threshold import otsu
+    from plenoptrack.calibration._targets_kernels import weighted_centroids
+    from plenoptrack.calibration.targets import flatten_background, partial_mask, region_boxes
+
+    views, _ = card_views(rig, 3.0, seed=8)
+    frac = np.isfinite(views.images).mean(axis=(1, 2))
+    edge = int(np.argmin(np.where(frac > 0.5, frac, 2.0)))  # the most cut of the usable
+    assert frac[edge] < 0.95
+    for m in (views.view_index(0.0, 0.0), edge):
+        img = views.images[m].astype(np.float64)
+        img[60:90, 100:160] = np.nan
+        flat = flatten_background(img, 61)
+        valid = np.isfinite(flat)
+        sig = -flat
+        lab, n = label(sig[None], [otsu(sig[valid])])
+        lab = lab[0]
+        bbox, area, _ = region_boxes(lab, n)
+        which = np.flatnonzero(area >= 4).astype(np.int64)
+        for g in (0, 2, 3):
+            want = region_boxes(lab, n, partial_mask(valid, g))[2][which]
+            got = weighted_centroids(np.where(valid, sig, np.nan), lab.astype(np.int64),
+                                     bbox, which, g, True, 0.0)[:, 4] > 0
+            assert 0 < want.sum() < len(want)
+            np.testing.assert_array_equal(got, want)
+
+
+def _weighted_centroid_by_numpy(sig, lab, box, label_no, g, card_level):
+    """One region's weighted centroid by SciPy and NumPy: its cityblock distance
+    transform (``distance_transform_cdt``), the ring's plane by ``numpy.linalg.lstsq``."""
+    from scipy import ndimage
+
+    rows, cols = sig.shape
+    r0, c0 = max(box[0] - g - 4, 0), max(box[1] - g - 4, 0)
+    r1, c1 = min(box[2] + g + 4, rows), min(box[3] + g + 4, cols)
+    s, lb = sig[r0:r1, c0:c1], lab[r0:r1, c0:c1]
+    d = ndimage.distance_transform_cdt(lb != label_no, metric="taxicab")
+    rr, cc = np.mgrid[r0:r1, c0:c1]
+    ring = (d > g + 1) & (d <= g + 4) & (lb == 0) & np.isfinite(s)
+    level = np.full(s.shape, card_level)
+    if ring.sum() >= 8:
+        a = np.column_stack([np.ones(ring.sum()), rr[ring], cc[ring]])
+        if abs(np.linalg.det(a.T @ a)) > 1e-9 * float(ring.sum()) ** 3:
+            k = np.linalg.lstsq(a, s[ring], rcond=None)[0]
+            level = k[0] + k[1] * rr + k[2] * cc
+    grown = (d <= g) & ((lb == 0) | (lb == label_no)) & np.isfinite(s)
+    wt = np.where(grown, s - level, 0.0)
+    wt[wt < 0] = 0.0
+    tot = wt.sum()
+    return (wt * rr).sum() / tot, (wt * cc).sum() / tot, wt.max(), tot
+
+
+def test_weighted_centroid_kernel_matches_numpy_and_scipy(frontal):
+    """The compiled weighted centroids (cityblock growth, local plane of the card level
+    solved by cofactors) against the same definition by SciPy's distance transform and
+    NumPy's least squares, on every region of a view."""
+    from plenoptrack._shared.regions import label
+    from plenoptrack._shared.threshold import otsu
+    from plenoptrack.calibration._targets_kernels import weighted_centroids
+    from plenoptrack.calibration.targets import flatten_background, region_boxes
+
+    views, _ = frontal
+    img = views.images[views.view_index(0.0, 0.0)].astype(np.float64)
+    flat = flatten_background(img, 61)
+    valid = np.isfinite(flat)
+    sig = np.where(valid, -flat, np.nan)
+    lab, n = label(sig[None], [otsu(sig[valid])])
+    lab = lab[0].astype(np.int64)
+    bbox, area, _ = region_boxes(lab, n)
+    which = np.flatnonzero(area >= 4).astype(np.int64)
+    got = weighted_centroids(sig, lab, bbox, which, 2, True, 0.0)
+    assert len(which) > 30
+    for k, m in enumerate(which):
+        want = _weighted_centroid_by_numpy(sig, lab, bbox[m], m + 1, 2, 0.0)
+        np.testing.assert_allclose(got[k, :4], want, rtol=1e-9, atol=1e-9)

@@ -21,9 +21,10 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from plenoptrack.calibration.measure import dot_table
+from plenoptrack.calibration.measure import dot_keys, dot_table
 from plenoptrack.calibration.models.base import LightFieldModel
-from plenoptrack.calibration.models.fitting import fit_model
+from plenoptrack.calibration.models.dlfc import DLFC
+from plenoptrack.calibration.models.fitting import PlaneFits, fit_model, plane_fits
 from plenoptrack.calibration.models.registry import model_class
 from plenoptrack.camera import Camera
 from plenoptrack.io import write_json
@@ -59,17 +60,28 @@ class Diagnostics:
 
 def diagnose(model: LightFieldModel, obs: pd.DataFrame, *, method: str, order: int = 3,
              camera: Camera | None = None, heldout: bool = True,
-             max_heldout_dots: int | None = 150) -> Diagnostics:
+             max_heldout_dots: int | None = 150, fits: PlaneFits | None = None
+             ) -> Diagnostics:
     """Residuals by depth and view radius, and leave-one-plane-out triangulation errors.
 
     ``max_heldout_dots`` caps the dots triangulated per held-out plane (an even subsample
-    over the plane's (i, j) order, i.e. spread over the card; None: all). Triangulation
-    dominates the diagnostics' time, and 150 dots give each plane's RMS to about 6 %.
+    over the plane's (i, j) order, i.e. spread over the card; None: all). 150 dots give
+    each plane's RMS to about 6 %. ``fits``: the per-plane normal equations of ``obs``
+    (:func:`~plenoptrack.calibration.models.fitting.plane_fits`) when the caller has
+    them (:func:`~plenoptrack.calibration.fit.calibrate` shares them with the order
+    selection); else they are summed here.
     """
-    xyz = obs[["X_mm", "Y_mm", "Z_mm"]].to_numpy(float)
-    res = model.project(xyz, obs[["u_mm", "v_mm"]].to_numpy(float)) - obs[
-        ["s_mm", "t_mm"]].to_numpy(float)
-    r = obs.assign(rs=res[:, 0], rt=res[:, 1], r2=(res**2).sum(axis=1))
+    if fits is not None and fits.normalises_as(model, obs):
+        res = fits.residuals(model)  # the inputs normalised and grouped once
+    else:
+        res = model.project(obs[["X_mm", "Y_mm", "Z_mm"]].to_numpy(float),
+                            obs[["u_mm", "v_mm"]].to_numpy(float)) - obs[
+            ["s_mm", "t_mm"]].to_numpy(float)
+    # only the columns the tables need (not a copy of the whole observation table)
+    cols = [c for c in ("plane", "Z_mm", "view", "du_px", "dv_px") if c in obs]
+    r = pd.DataFrame({**{c: obs[c].to_numpy() for c in cols}, "rs": res[:, 0],
+                      "rt": res[:, 1], "r2": np.einsum("ij,ij->i", res, res)}, copy=False)
+    del res
     by_depth = r.groupby("Z_mm" if "plane" not in r else "plane").agg(
         Z_mm=("Z_mm", "median"), n=("rs", "size"), rms_s_mm=("rs", lambda q: _rms(q)),
         rms_t_mm=("rt", lambda q: _rms(q)), rms_mm=("r2", lambda q: np.sqrt(q.mean() / 2)),
@@ -86,7 +98,7 @@ def diagnose(model: LightFieldModel, obs: pd.DataFrame, *, method: str, order: i
     planes = np.sort(obs.plane.unique())
     if heldout:
         ho, note = heldout_errors(obs, method, order=order, camera=camera,
-                                  max_dots=max_heldout_dots)
+                                  max_dots=max_heldout_dots, fits=fits)
         if note:
             warnings.append(note)
     else:
@@ -94,7 +106,7 @@ def diagnose(model: LightFieldModel, obs: pd.DataFrame, *, method: str, order: i
     summary = {
         "method": method, "order": order if model.has_order else None,
         "n_planes": int(len(planes)), "n_observations": int(len(obs)),
-        "n_dots": int(obs.groupby(["plane", "i", "j"]).ngroups),
+        "n_dots": _count_distinct(dot_keys(obs)),
         "n_views": int(obs.view.nunique()),
         "rms_residual_mm": float(np.sqrt(r.r2.mean() / 2)),
         "condition_number": cond if np.isfinite(cond) else None,
@@ -110,14 +122,18 @@ def diagnose(model: LightFieldModel, obs: pd.DataFrame, *, method: str, order: i
 
 def heldout_errors(obs: pd.DataFrame, method: str, *, order: int = 3,
                    camera: Camera | None = None, planes=None,
-                   max_dots: int | None = 150) -> tuple[pd.DataFrame, str | None]:
+                   max_dots: int | None = 150, fits: PlaneFits | None = None
+                   ) -> tuple[pd.DataFrame, str | None]:
     """Leave-one-plane-out errors: each plane (default: every interior one) triangulated
     with a model fitted without it.
 
     Returns the table ``Z_mm, n_dots, rms_x_mm, rms_y_mm, rms_z_mm, mean_z_mm`` and a note
     when there are too few planes for the check at this order. ``max_dots`` caps the dots
     triangulated per plane (an even subsample over the card; None: all): 150 dots give a
-    plane's RMS to about 6 %.
+    plane's RMS to about 6 %. A DLFC is refitted from per-plane normal equations summed
+    once (``fits``: those of ``obs`` when the caller has them, of an order >= ``order``;
+    :class:`~plenoptrack.calibration.models.fitting.PlaneFits`), the other methods from
+    the observations.
     """
     cols = ["Z_mm", "n_dots", "rms_x_mm", "rms_y_mm", "rms_z_mm", "mean_z_mm"]
     rows, note = [], None
@@ -125,17 +141,18 @@ def heldout_errors(obs: pd.DataFrame, method: str, *, order: int = 3,
         zmed = obs.groupby("plane").Z_mm.median()
         if planes is None:
             planes = [k for k in zmed.index if zmed[k] not in (zmed.min(), zmed.max())]
+        n_planes = obs.plane.nunique()
+        # a DLFC's refits solve per-plane normal equations summed once
+        if fits is None or fits.order < order or model_class(method) is not DLFC:
+            fits = (plane_fits(obs, method, order)
+                    if len(planes) and n_planes - 1 > order + 1 else None)
         for k in planes:
-            train = obs[obs.plane != k]
-            if train.plane.nunique() <= order + 1 and model_class(method).has_order:
+            if n_planes - (k in zmed.index) <= order + 1 and model_class(method).has_order:
                 note = "too few planes for leave-one-plane-out checks at this order"
                 break
-            sub = train.copy()
-            sub.attrs = dict(obs.attrs)
-            if "stack_dots" in obs.attrs:
-                sd = obs.attrs["stack_dots"]
-                sub.attrs["stack_dots"] = sd[sd.plane != k]
-            m = fit_model(sub, method, order=order, camera=camera)
+            m = fits.fit_without([k], order) if fits is not None else None
+            if m is None:
+                m = fit_model(_without_plane(obs, k), method, order=order, camera=camera)
             _, truth, uv, st = dot_table(obs[obs.plane == k])
             if len(truth) == 0:
                 continue
@@ -148,6 +165,17 @@ def heldout_errors(obs: pd.DataFrame, method: str, *, order: int = 3,
                          "rms_x_mm": _rms(e[:, 0]), "rms_y_mm": _rms(e[:, 1]),
                          "rms_z_mm": _rms(e[:, 2]), "mean_z_mm": float(e[:, 2].mean())})
     return pd.DataFrame(rows, columns=cols), note
+
+
+def _without_plane(obs: pd.DataFrame, k) -> pd.DataFrame:
+    """The observations of every plane but ``k``, with the attributes (and the focal-stack
+    dots of the other planes)."""
+    sub = obs[obs.plane != k].copy()
+    sub.attrs = dict(obs.attrs)
+    if "stack_dots" in obs.attrs:
+        sd = obs.attrs["stack_dots"]
+        sub.attrs["stack_dots"] = sd[sd.plane != k]
+    return sub
 
 
 def write_report(diag: Diagnostics, out_dir: str | Path) -> list[Path]:
@@ -194,6 +222,11 @@ def write_report(diag: Diagnostics, out_dir: str | Path) -> list[Path]:
     plt.close(fig)
     paths.append(png)
     return paths
+
+
+def _count_distinct(keys: np.ndarray) -> int:
+    """Distinct keys (N,) or rows (N, k)."""
+    return int(len(np.unique(keys, axis=0)) if keys.ndim == 2 else len(pd.unique(keys)))
 
 
 def _rms(q) -> float:

@@ -12,7 +12,10 @@
    ``measure_vdw.py``).
 3. :func:`~plenoptrack.calibration.models.fitting.fit_model` -- thin lens, VDW or DLFC on
    the observations, with one robust re-fit that drops gross mis-detections; the order by
-   held-out error with :func:`select_order` (``order="auto"``).
+   held-out error with :func:`select_order` (``order="auto"``). A DLFC's fits -- the order
+   selection's, the calibration's and the held-out checks' -- solve one set of per-plane
+   normal equations (:class:`~plenoptrack.calibration.models.fitting.PlaneFits`), summed
+   once in bounded memory.
 4. :func:`~plenoptrack.calibration.diagnostics.diagnose` -- ``(s, t)`` residuals by target
    depth and by view radius, and leave-one-plane-out errors (the held-out check of
    Hall (2019) Chapter III.C).
@@ -45,7 +48,12 @@ from plenoptrack.calibration.measure import (
     measure_targets,
     reconcile_planes,
 )
-from plenoptrack.calibration.models.fitting import fit_model, noise_table
+from plenoptrack.calibration.models.fitting import (
+    PlaneFits,
+    fit_model,
+    noise_table,
+    plane_fits,
+)
 from plenoptrack.calibration.models.registry import model_class
 from plenoptrack.camera import Camera
 from plenoptrack.defaults import CALIBRATION_METHODS, DEFAULT_SAMPLES1D
@@ -55,6 +63,8 @@ from plenoptrack.mla.grid import MicrolensGrid
 #: The method names (re-exported for the old path: the list is
 #: :data:`plenoptrack.defaults.CALIBRATION_METHODS`).
 METHOD_NAMES = CALIBRATION_METHODS
+#: The DLFC orders ``order="auto"`` chooses from (:func:`select_order`).
+ORDER_CANDIDATES = (3, 4)
 
 __all__ = [
     "calibrate", "select_order",
@@ -118,10 +128,15 @@ def calibrate(
                           centroid=centroid, vdw=cls.needs_focal_stacks,
                           progress=progress)
     scores = {}
+    # a DLFC's fits (order selection, the calibration, held-out checks) share one set of
+    # per-plane normal equations, summed to the highest order they need
+    fits = plane_fits(obs, method, max(ORDER_CANDIDATES) if auto else order)
     if auto and cls.auto_order:
-        order, scores = select_order(obs, method, camera=cam)
-    model = fit_model(obs, method, order=order, camera=cam)
-    diag = diagnose(model, obs, method=method, order=order, camera=cam, heldout=heldout)
+        order, scores = select_order(obs, method, camera=cam, fits=fits)
+    model = fit_model(obs, method, order=order, camera=cam, fits=fits)
+    diag = diagnose(model, obs, method=method, order=order, camera=cam, heldout=heldout,
+                    fits=fits)
+    del fits
     if scores:
         diag.summary["order_selection"] = {str(k): v for k, v in scores.items()}
     offsets = obs[["view", "du_px", "dv_px"]].drop_duplicates().sort_values("view")[
@@ -133,8 +148,13 @@ def calibrate(
 
 
 def select_order(obs: pd.DataFrame, method: str, *, camera: Camera | None = None,
-                 candidates: tuple[int, ...] = (3, 4)) -> tuple[int, dict[int, float]]:
+                 candidates: tuple[int, ...] = ORDER_CANDIDATES,
+                 fits: PlaneFits | None = None) -> tuple[int, dict[int, float]]:
     """Polynomial order with the smallest held-out error (``order="auto"``).
+
+    ``fits``: the per-plane normal equations of ``obs`` up to ``max(candidates)``
+    (:func:`~plenoptrack.calibration.models.fitting.plane_fits`) when the caller has
+    them; else they are summed here, once for all candidates.
 
     Two interior planes (nearest the 30 % and 70 % points of the depth range) are each
     left out and triangulated; the score is the 3-D RMS error in units of the rig's
@@ -161,10 +181,12 @@ def select_order(obs: pd.DataFrame, method: str, *, camera: Camera | None = None
     except PlenoptrackError:
         sx, sz = 1.0, 1.0
     scores: dict[int, float] = {}
-    for order in candidates:
-        if n - 1 <= order + 1:
-            continue
-        ho, note = heldout_errors(obs, method, order=order, camera=camera, planes=picks)
+    usable = [o for o in candidates if n - 1 > o + 1]
+    if usable and (fits is None or fits.order < max(usable)):
+        fits = plane_fits(obs, method, max(usable))
+    for order in usable:
+        ho, note = heldout_errors(obs, method, order=order, camera=camera, planes=picks,
+                                  fits=fits)
         if note or not len(ho):
             continue
         w = ho.n_dots.to_numpy(float)

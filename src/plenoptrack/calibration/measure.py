@@ -21,13 +21,15 @@ References
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pandas as pd
 
 from plenoptrack.calibration.manifest import TargetImage
 from plenoptrack.calibration.measure_vdw import measure_stack_dots
 from plenoptrack.calibration.models.thinlens import ThinLensModel
-from plenoptrack.calibration.targets import detect_target
+from plenoptrack.calibration.targets import detect_target, observation_columns
 from plenoptrack.camera import Camera
 from plenoptrack.defaults import DEFAULT_SAMPLES1D
 from plenoptrack.errors import PlenoptrackError
@@ -36,7 +38,8 @@ from plenoptrack.lightfield import decode, perspective_views
 from plenoptrack.lightfield.decode import decode_white
 from plenoptrack.mla.grid import MicrolensGrid
 
-__all__ = ["apply_dot_tables", "dot_table", "measure_targets", "reconcile_planes"]
+__all__ = ["apply_dot_tables", "dot_keys", "dot_table", "measure_targets",
+           "reconcile_planes"]
 
 
 def measure_targets(
@@ -82,20 +85,63 @@ def measure_targets(
                                 method=centroid)
         except PlenoptrackError as exc:
             raise PlenoptrackError(exc.reason, tg.path) from None
-        obs["plane"] = k
-        obs["file"] = tg.path.name
         skipped[tg.path.name] = obs.attrs.get("skipped_views", [])
-        parts.append(obs)
+        # kept until all images are done: the dots (the other columns follow from the
+        # views' geometry, rebuilt once for all images below), a third of the table
+        parts.append(({c: obs[c].to_numpy().copy() for c in _DOT_COLUMNS},
+                      _geometry(views), z, tg.path.name))
         if vdw:
-            stacks.append((k, views, obs))
+            stacks.append((k, views, None))
+        # the image, its light field and views go before the next image is read (the
+        # focal stacks of VDW keep the views)
+        del raw, lf, views, obs
         if progress is not None:
             progress(1)
-    obs = reconcile_planes(pd.concat(parts, ignore_index=True), spacing_mm)
-    obs = apply_dot_tables(obs, targets, spacing_mm)
+    obs = _observation_table(parts, spacing_mm)
+    obs = _reconcile(obs, spacing_mm)  # the table is ours: no copy
+    if any(tg.dots is not None for tg in targets):
+        obs = apply_dot_tables(obs, targets, spacing_mm)
     obs.attrs["skipped_views"] = skipped
     if vdw:
         obs.attrs["stack_dots"] = _stack_dots(stacks, obs, cam)
     return obs
+
+
+#: Columns of :func:`detect_target`'s table that measure_targets keeps per image.
+_DOT_COLUMNS = ("view", "i", "j", "row", "col")
+
+
+def _geometry(views):
+    """The views' geometry without their images and light field (for the columns that
+    follow from it)."""
+    return replace(views, images=np.empty((views.n_views, 0, 0), dtype=np.float32),
+                   native=None)
+
+
+def _observation_table(parts: list, spacing_mm: float) -> pd.DataFrame:
+    """The observation table of every image from the dots ``parts`` (columns of
+    :data:`_DOT_COLUMNS`, views' geometry, depth, file name per image), written image by
+    image into the columns of the whole table (the dots of each image are dropped as
+    they are used)."""
+    total = sum(len(p[0]["view"]) for p in parts)
+    out: dict[str, np.ndarray] = {}
+    at = 0
+    for k in range(len(parts)):
+        dots, geom, z, name = parts[k]
+        parts[k] = None
+        n = len(dots["view"])
+        c = observation_columns(geom, dots["view"], dots["i"], dots["j"], dots["row"],
+                                dots["col"], spacing_mm=spacing_mm, z_mm=z)
+        c["plane"] = np.full(n, k, dtype=np.int64)
+        c["file"] = np.empty(n, dtype=object)
+        c["file"][:] = name  # one reference to one str (np.full would make n of them)
+        for col, a in c.items():
+            if col not in out:
+                out[col] = np.empty(total, dtype=a.dtype)
+            out[col][at:at + n] = a
+        at += n
+        del dots, c
+    return pd.DataFrame(out, copy=False)
 
 
 def reconcile_planes(obs: pd.DataFrame, spacing_mm: float) -> pd.DataFrame:
@@ -112,7 +158,11 @@ def reconcile_planes(obs: pd.DataFrame, spacing_mm: float) -> pd.DataFrame:
     smooth after it (true for a traverse along the viewing direction with planes a few mm
     apart).
     """
-    obs = obs.copy()
+    return _reconcile(obs.copy(), spacing_mm)
+
+
+def _reconcile(obs: pd.DataFrame, spacing_mm: float) -> pd.DataFrame:
+    """:func:`reconcile_planes` in place: ``obs`` is changed and returned."""
     planes = np.sort(obs.plane.unique())
     if len(planes) < 2:
         return obs
@@ -175,28 +225,53 @@ def apply_dot_tables(obs: pd.DataFrame, targets: list[TargetImage],
     return obs.reset_index(drop=True)
 
 
+def dot_keys(obs: pd.DataFrame) -> np.ndarray:
+    """One key per physical dot ``(plane, i, j)`` of each observation, ordered as the
+    triples: one integer (N,) (mixed radix), or the triples (N, 3) where the index ranges
+    are too wide for one."""
+    cols = [obs[c].to_numpy().astype(np.int64) for c in ("plane", "i", "j")]
+    if not len(obs):
+        return np.zeros(0, dtype=np.int64)
+    spans = [int(a.max()) - int(a.min()) + 1 for a in cols]
+    if float(np.prod(spans, dtype=float)) >= 2.0**62:
+        return np.column_stack(cols)
+    key = np.zeros(len(obs), dtype=np.int64)
+    for a, span in zip(cols, spans, strict=True):
+        key = key * span + (a - a.min())
+    return key
+
+
 def dot_table(obs: pd.DataFrame, min_views: int = 5
               ) -> tuple[list[tuple[int, int, int]], np.ndarray, np.ndarray, np.ndarray]:
     """Group observations by physical dot seen in at least ``min_views`` views: ``keys``
-    (list of (plane, i, j)), truth ``(P, 3)`` (known X, Y, Z, mm), and padded ``uv``,
-    ``st`` ``(P, V, 2)`` arrays (mm; NaN where missing), as triangulation takes them."""
-    views = np.sort(obs.view.unique())
+    (list of (plane, i, j), sorted), truth ``(P, 3)`` (known X, Y, Z, mm, of the dot's
+    first observation), and padded ``uv``, ``st`` ``(P, V, 2)`` arrays (mm; NaN where
+    missing; columns: the views present, in increasing order), as triangulation takes
+    them."""
+    view = obs.view.to_numpy()
+    views = np.unique(view)
     col = np.full(views.max() + 1, -1, dtype=np.int64)
     col[views] = np.arange(len(views))
-    g = obs.groupby(["plane", "i", "j"], sort=True)
-    sizes = g.size()
-    sizes = sizes[sizes >= min_views]
-    keys = list(sizes.index)
-    pid = pd.Series(np.arange(len(keys)), index=sizes.index)
-    sel = obs.set_index(["plane", "i", "j"]).loc[sizes.index].reset_index()
-    p = pid.loc[pd.MultiIndex.from_frame(sel[["plane", "i", "j"]])].to_numpy()
-    v = col[sel.view.to_numpy()]
-    uv = np.full((len(keys), len(views), 2), np.nan)
+    cols = [obs[c].to_numpy().astype(np.int64) for c in ("plane", "i", "j")]
+    key = dot_keys(obs)
+    _, first, inv, counts = np.unique(key, axis=0 if key.ndim == 2 else None,
+                                      return_index=True, return_inverse=True,
+                                      return_counts=True)
+    inv = inv.ravel()
+    good = counts >= min_views
+    pid = np.where(good, np.cumsum(good) - 1, -1)
+    rows = np.flatnonzero(good[inv])
+    p = pid[inv[rows]]
+    v = col[view[rows]]
+    n_dots = int(good.sum())
+    uv = np.full((n_dots, len(views), 2), np.nan)
     st = np.full_like(uv, np.nan)
-    uv[p, v] = sel[["u_mm", "v_mm"]].to_numpy()
-    st[p, v] = sel[["s_mm", "t_mm"]].to_numpy()
-    truth = sel.groupby(["plane", "i", "j"], sort=True)[["X_mm", "Y_mm", "Z_mm"]].first()
-    return keys, truth.to_numpy(float), uv, st
+    uv[p, v] = obs[["u_mm", "v_mm"]].to_numpy()[rows]
+    st[p, v] = obs[["s_mm", "t_mm"]].to_numpy()[rows]
+    head = first[good]
+    keys = list(zip(*(a[head].tolist() for a in cols), strict=True))
+    truth = obs[["X_mm", "Y_mm", "Z_mm"]].to_numpy(float)[head]
+    return keys, truth, uv, st
 
 
 # ----------------------------------------------------------------------------- helpers

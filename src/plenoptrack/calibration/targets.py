@@ -33,6 +33,7 @@ References
 from __future__ import annotations
 
 import heapq
+from collections.abc import Iterator
 from typing import Literal
 
 import numpy as np
@@ -47,7 +48,8 @@ from plenoptrack.errors import PlenoptrackError
 
 Method = Literal["weighted", "binary"]
 
-__all__ = ["associate_grid", "detect_target", "find_dots", "flatten_background"]
+__all__ = ["associate_grid", "detect_target", "find_dots", "flatten_background",
+           "observation_columns", "partial_mask", "region_boxes"]
 
 
 def detect_target(
@@ -111,7 +113,9 @@ def detect_target(
     already matched view nearest in offset: every dot is predicted at its position there
     plus the dot shift per unit view offset (a 2x2 map fitted over all matched views),
     the median residual of a first nearest-neighbour pass corrects the prediction, and a
-    second pass keeps detections within ``tol`` spacings (one detection per dot).
+    second pass keeps detections within ``tol`` spacings (one detection per dot). The
+    dots of the views are found on :func:`detect_threads` threads while the views found
+    are matched.
     """
     if not (np.isfinite(spacing_mm) and spacing_mm > 0) or not np.isfinite(z_mm):
         raise PlenoptrackError("spacing_mm must be positive and z_mm finite")
@@ -148,29 +152,24 @@ def detect_target(
     offs = np.asarray(views.offsets_px, dtype=float)
     done = [c]
     skipped = []
-    order = sorted(range(n_v), key=lambda m: (np.hypot(*offs[m]), m))
-    for m in order:
-        if m == c:
-            continue
-        try:
-            d = find_dots(views.images[m], dark=dark, method=method, **find_kw)
-        except PlenoptrackError:  # (almost) no valid pixels: an outer view off the MLA
+    # the shift per unit view offset is a least-squares fit through 0 over the dots of all
+    # matched views; every dot of view q contributes the row offs[q] - offs[c], so the
+    # tall system is kept compressed, one row per view: sqrt(n_q) times the offset and
+    # the mean shift of its n_q dots (the same minimiser and singular values)
+    comp_o, comp_p, n_rows = [], [], 0
+    order = [m for m in sorted(range(n_v), key=lambda m: (np.hypot(*offs[m]), m)) if m != c]
+    found = _find_in_views(views.images, order, dark=dark, method=method, **find_kw)
+    for m, d in zip(order, found, strict=True):
+        if d is None:  # (almost) no valid pixels: an outer view off the MLA
             skipped.append(m)
             continue
         if len(d) == 0:
             skipped.append(m)
             continue
         det = d[["col", "row"]].to_numpy()
-        # shift per unit view offset from all matched views (least squares, through 0)
-        rel_o, rel_p = [], []
-        for q in done:
-            ok = np.isfinite(P[q, :, 0]) & np.isfinite(P[c, :, 0])
-            if q != c and ok.any():
-                rel_o.append(np.broadcast_to(offs[q] - offs[c], (ok.sum(), 2)))
-                rel_p.append(P[q, ok] - P[c, ok])
-        if rel_o:
-            Ao, Ap = np.concatenate(rel_o), np.concatenate(rel_p)
-            Rm = np.linalg.lstsq(Ao, Ap, rcond=None)[0]
+        if comp_o:
+            Rm = np.linalg.lstsq(np.array(comp_o), np.array(comp_p),
+                                 rcond=np.finfo(float).eps * max(n_rows, 2))[0]
         else:
             Rm = np.zeros((2, 2))
         dist_o = np.hypot(*(offs[done] - offs[m]).T)
@@ -187,38 +186,64 @@ def detect_target(
             continue
         pred = pred + np.median(det[kk[close]] - pred[close], axis=0)
         dd, kk = tree.query(pred, k=1)
-        ok = dd < tol * spacing_px
-        # one detection per dot: keep the closest claimant
-        best = {}
-        for n in np.flatnonzero(ok):
-            if kk[n] not in best or dd[n] < dd[best[kk[n]]]:
-                best[kk[n]] = n
-        sel = np.array(sorted(best.values()), dtype=np.int64)
+        # one detection per dot: keep the closest claimant (the first of equals)
+        cand = np.flatnonzero(dd < tol * spacing_px)
+        cand = cand[np.lexsort((cand, dd[cand], kk[cand]))]
+        sel = np.sort(cand[np.r_[True, kk[cand][1:] != kk[cand][:-1]]] if len(cand)
+                      else cand)
         if len(sel) < min_dots * min_dots:
             skipped.append(m)
             continue
         P[m, sel] = det[kk[sel]]
         done.append(m)
+        n_q = len(sel)
+        root = np.sqrt(n_q)
+        comp_o.append(root * (offs[m] - offs[c]))
+        comp_p.append(root * (P[m, sel] - P[c, sel]).mean(axis=0))
+        n_rows += n_q
     ij = np.array(keys, dtype=np.int64)
-    uv = views.uv_mm
-    parts = []
-    for m in sorted(done):
-        ok = np.isfinite(P[m, :, 0])
-        col, row = P[m, ok, 0], P[m, ok, 1]
-        s, t = views.st_of_pixel(row, col)
-        n = int(ok.sum())
-        parts.append(pd.DataFrame({
-            "view": np.full(n, m, dtype=np.int64),
-            "du_px": offs[m, 0], "dv_px": offs[m, 1],
-            "u_mm": uv[m, 0], "v_mm": uv[m, 1],
-            "i": ij[ok, 0], "j": ij[ok, 1], "row": row, "col": col,
-            "s_mm": s, "t_mm": t,
-            "X_mm": ij[ok, 0] * float(spacing_mm), "Y_mm": ij[ok, 1] * float(spacing_mm),
-            "Z_mm": np.full(n, float(z_mm)),
-        }))
-    out = pd.concat(parts, ignore_index=True)
+    vd = np.array(sorted(done), dtype=np.int64)
+    rv, dot = np.nonzero(np.isfinite(P[vd, :, 0]))  # view by view, dots in index order
+    mv = vd[rv]
+    out = pd.DataFrame(observation_columns(views, mv, ij[dot, 0], ij[dot, 1], P[mv, dot, 1],
+                                           P[mv, dot, 0], spacing_mm=spacing_mm, z_mm=z_mm),
+                       copy=False)
     out.attrs.update(dark=bool(dark), skipped_views=sorted(skipped))
     return out
+
+
+def observation_columns(views, view: np.ndarray, i: np.ndarray, j: np.ndarray,
+                        row: np.ndarray, col: np.ndarray, *, spacing_mm: float,
+                        z_mm: float) -> dict[str, np.ndarray]:
+    """The columns of :func:`detect_target`'s table from its dots.
+
+    Parameters
+    ----------
+    views : plenoptrack.lightfield.Views
+        The views' geometry (offsets, aperture and microlens-plane millimetres; no images
+        needed).
+    view, i, j : ndarray of int, shape (N,)
+        View index and grid node of each detection.
+    row, col : ndarray of float, shape (N,)
+        Its position, view px.
+    spacing_mm, z_mm : float
+        Dot spacing and card depth, mm.
+
+    Returns
+    -------
+    dict of str to ndarray
+        ``view, du_px, dv_px, u_mm, v_mm, i, j, row, col, s_mm, t_mm, X_mm, Y_mm, Z_mm``.
+    """
+    offs = np.asarray(views.offsets_px, dtype=float)
+    uv = views.uv_mm
+    s, t = views.st_of_pixel(row, col)
+    return {
+        "view": view, "du_px": offs[view, 0], "dv_px": offs[view, 1],
+        "u_mm": uv[view, 0], "v_mm": uv[view, 1],
+        "i": i, "j": j, "row": row, "col": col, "s_mm": s, "t_mm": t,
+        "X_mm": i * float(spacing_mm), "Y_mm": j * float(spacing_mm),
+        "Z_mm": np.full(len(view), float(z_mm)),
+    }
 
 
 def find_dots(
@@ -291,54 +316,55 @@ def find_dots(
     empty = pd.DataFrame({"row": [], "col": [], "area_px": [], "contrast": []})
     if valid.sum() < 16:
         raise PlenoptrackError("dot image has fewer than 16 valid pixels")
-    vals = flat[valid]
     if dark is None:
+        vals = flat[valid]
         med, mean = np.median(vals), vals.mean()
         m3 = np.mean((vals - mean) ** 3)
         dark = bool(m3 < 0) if abs(mean - med) < 1e-12 else bool(mean < med)
-    sig = -flat if dark else flat  # dots positive
+        del vals
+    sig = np.negative(flat, out=flat) if dark else flat  # dots positive (flat is ours)
     sv = sig[valid]
     if np.ptp(sv) <= 0:
         empty.attrs.update(dark=dark, threshold=np.nan, method=method)
         return empty
     thr = otsu(sv)
-    card_level = float(np.median(sv[sv <= thr])) if np.any(sv <= thr) else 0.0
+    below = sv[sv <= thr]
+    card_level = float(np.median(below, overwrite_input=True)) if len(below) else 0.0
+    del below
     lab3, n_lab = label(sig[None], [thr])  # NaN (invalid) pixels are background
     lab = lab3[0]
     if n_lab == 0:
         empty.attrs.update(dark=dark, threshold=thr, method=method)
         return empty
     idx = np.arange(1, n_lab + 1)
-    area = np.bincount(lab.ravel(), minlength=n_lab + 1)[1:]
     g = grow_px if method == "weighted" else 0
     # partial dots: the region grown by g + 1 px meets the NaN area or the image frame
-    struct = ndimage.generate_binary_structure(2, 1)
-    bad = np.pad(~valid, 1, constant_values=True)
-    bad = ndimage.binary_dilation(bad, struct, iterations=g + 1)[1:-1, 1:-1]
-    partial = ndimage.maximum(bad, lab, idx).astype(bool)
-    keep = (area >= min_area_px) & ~partial
+    if method == "binary":
+        bbox, area, partial = region_boxes(lab, n_lab, partial_mask(valid, g))
+    else:  # the weighted centroids' windows flag them (the same test, per region)
+        bbox, area, _ = region_boxes(lab, n_lab)
+    keep = area >= min_area_px
     if max_area_px is not None:
         keep &= area <= max_area_px
-    rr_img, cc_img = np.indices(img.shape, dtype=np.float64)
     if method == "binary":
+        keep &= ~partial
+        rr_img, cc_img = np.indices(img.shape, dtype=np.float64)
         rr = ndimage.mean(rr_img, lab, idx)
         cc = ndimage.mean(cc_img, lab, idx)
         contrast = ndimage.maximum(sig, lab, idx) - card_level
     else:
         # each region grown by g px (cityblock, never into another region); the card level
         # under it from a plane fitted to the card pixels g+1 .. g+4 px around it
-        objs = ndimage.find_objects(lab)
-        bbox = np.array([(o[0].start, o[1].start, o[0].stop, o[1].stop) for o in objs],
-                        dtype=np.int64)
+        kk = np.flatnonzero(keep)
         res = weighted_centroids(np.where(valid, sig, np.nan), lab.astype(np.int64), bbox,
-                                 np.flatnonzero(keep).astype(np.int64), int(g),
-                                 bool(local_level), float(card_level))
+                                 kk.astype(np.int64), int(g), bool(local_level),
+                                 float(card_level))
         rr = np.full(n_lab, np.nan)
         cc = np.full(n_lab, np.nan)
         contrast = np.zeros(n_lab)
         tot = np.zeros(n_lab)
-        kk = np.flatnonzero(keep)
-        rr[kk], cc[kk], contrast[kk], tot[kk] = res.T
+        rr[kk], cc[kk], contrast[kk], tot[kk] = res[:, :4].T
+        keep[kk[res[:, 4] > 0]] = False
         keep &= tot > 0
     df = pd.DataFrame({"row": rr[keep], "col": cc[keep], "area_px": area[keep].astype(int),
                        "contrast": np.asarray(contrast, dtype=float)[keep]})
@@ -398,12 +424,14 @@ def associate_grid(
     o = np.asarray(origin_xy if origin_xy is not None else image_centre_xy, dtype=float)
     tree = cKDTree(xy)
     start = int(tree.query(o)[1])
+    xyl = xy.tolist()  # Python floats: the growth below is one node at a time
     node_of = {(0, 0): start}
-    pos = {(0, 0): xy[start]}
+    pos = {(0, 0): xyl[start]}
     taken = np.zeros(len(xy), dtype=bool)
     taken[start] = True
     heap = [(0, 0, 0)]
     seen = {(0, 0)}
+    limit = tol * spacing
     while heap:
         _, i, j = heapq.heappop(heap)
         if (i, j) not in node_of:
@@ -414,27 +442,20 @@ def associate_grid(
                 continue
             known = [(p, q) for p in range(n[0] - 2, n[0] + 3) for q in range(n[1] - 2, n[1] + 3)
                      if (p, q) in pos]
-            pred = None
-            if len(known) >= 3:
-                ij = np.array(known, dtype=float)
-                if np.linalg.matrix_rank(ij - ij.mean(axis=0)) == 2:
-                    A = np.column_stack([np.ones(len(ij)), ij])
-                    P = np.array([pos[k] for k in known])
-                    coef, *_ = np.linalg.lstsq(A, P, rcond=None)
-                    pred = coef[0] + n[0] * coef[1] + n[1] * coef[2]
+            pred = _local_affine(known, pos, n) if len(known) >= 3 else None
             if pred is None:
                 step = a[0] * di + a[1] * dj
                 back = (i - di, j - dj)
                 if back in pos:  # local vector along this direction
-                    step = pos[(i, j)] - pos[back]
+                    step = np.subtract(pos[(i, j)], pos[back])
                 pred = pos[(i, j)] + step
             dist, k = tree.query(pred, k=2)
-            for dd, kk in zip(np.atleast_1d(dist), np.atleast_1d(k), strict=False):
-                if dd > tol * spacing or kk >= len(xy):
+            for dd, kk in zip(dist.tolist(), k.tolist(), strict=True):
+                if dd > limit or kk >= len(xy):
                     break
                 if not taken[kk]:
-                    node_of[n] = int(kk)
-                    pos[n] = xy[kk]
+                    node_of[n] = kk
+                    pos[n] = xyl[kk]
                     taken[kk] = True
                     if n not in seen:
                         seen.add(n)
@@ -443,13 +464,87 @@ def associate_grid(
     items = sorted(node_of.items(), key=lambda t: t[1])
     df = pd.DataFrame({
         "dot_index": np.array([t[1] for t in items], dtype=np.int64),
-        "x": [xy[t[1], 0] for t in items],
-        "y": [xy[t[1], 1] for t in items],
+        "x": xy[[t[1] for t in items], 0],
+        "y": xy[[t[1] for t in items], 1],
         "i": np.array([t[0][0] for t in items], dtype=np.int64),
         "j": np.array([t[0][1] for t in items], dtype=np.int64),
     })
     df.attrs["lattice_px"] = a
     return df
+
+
+def partial_mask(valid: np.ndarray, grow_px: int) -> np.ndarray:
+    """Pixels within ``grow_px + 1`` cityblock steps of an invalid pixel or of the image
+    frame: a dot with a pixel there is partial (:func:`find_dots`).
+
+    Parameters
+    ----------
+    valid : ndarray of bool, shape (rows, cols)
+        Finite pixels.
+    grow_px : int
+        Growth of the regions for their centroids, px.
+
+    Returns
+    -------
+    ndarray of bool, shape (rows, cols)
+    """
+    from scipy import ndimage
+
+    struct = ndimage.generate_binary_structure(2, 1)
+    bad = np.pad(~valid, 1, constant_values=True)
+    return ndimage.binary_dilation(bad, struct, iterations=int(grow_px) + 1)[1:-1, 1:-1]
+
+
+def region_boxes(lab: np.ndarray, n_lab: int, mask: np.ndarray | None = None
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Bounding box, area and whether it holds a ``mask`` pixel, of every region of a
+    label image, from one sort of its labelled pixels.
+
+    What ``scipy.ndimage.find_objects(lab)`` (the boxes), ``numpy.bincount(lab)`` (the
+    areas) and ``scipy.ndimage.maximum(mask, lab, 1 .. n_lab)`` (the flags) give
+    (``tests/test_targets.py``), without a Python object per region.
+
+    Parameters
+    ----------
+    lab : ndarray of int, shape (rows, cols)
+        Labels ``1 .. n_lab`` (0: background).
+    n_lab : int
+        Number of regions.
+    mask : ndarray of bool, shape (rows, cols), optional
+        (None: ``hit`` is all False.)
+
+    Returns
+    -------
+    bbox : ndarray of int64, shape (n_lab, 4)
+        ``row0, col0, row1, col1`` of region ``L = 1 ..`` in row ``L - 1``, px (the
+        stops exclusive, as the slices of ``find_objects``; zeros for a label without
+        pixels).
+    area : ndarray of int64, shape (n_lab,)
+        Pixels of each region.
+    hit : ndarray of bool, shape (n_lab,)
+        Whether a pixel of the region is set in ``mask``.
+    """
+    flat = lab.ravel()
+    pix = np.flatnonzero(flat)
+    lv = flat[pix]
+    order = np.argsort(lv, kind="stable")  # stable: raster order within each region
+    pix, lv = pix[order], lv[order].astype(np.int64)
+    starts = np.flatnonzero(np.r_[True, lv[1:] != lv[:-1]]) if len(lv) else np.zeros(0, int)
+    stops = np.r_[starts[1:], len(lv)]
+    rows, cols = np.divmod(pix, lab.shape[1])
+    slot = lv[starts] - 1
+    bbox = np.zeros((n_lab, 4), dtype=np.int64)
+    area = np.zeros(n_lab, dtype=np.int64)
+    hit = np.zeros(n_lab, dtype=bool)
+    if len(starts):
+        bbox[slot, 0] = rows[starts]
+        bbox[slot, 1] = np.minimum.reduceat(cols, starts)
+        bbox[slot, 2] = rows[stops - 1] + 1
+        bbox[slot, 3] = np.maximum.reduceat(cols, starts) + 1
+        area[slot] = stops - starts
+        if mask is not None:
+            hit[slot] = np.logical_or.reduceat(mask.ravel()[pix], starts)
+    return bbox, area, hit
 
 
 def flatten_background(image: np.ndarray, size_px: int) -> np.ndarray:
@@ -473,6 +568,81 @@ def flatten_background(image: np.ndarray, size_px: int) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- helpers
+
+
+def _find_in_views(images: np.ndarray, which: list[int], **find_kw) -> Iterator:
+    """:func:`find_dots` of the views ``which`` of ``images``, yielded in that order (None
+    for a view it refuses), found on :func:`detect_threads` threads while the caller
+    matches the views already found: the views are independent, and the work releases
+    the GIL for most of its time (NumPy, the compiled kernels)."""
+
+    def one(m: int) -> pd.DataFrame | None:
+        try:
+            return find_dots(images[m], **find_kw)
+        except PlenoptrackError:
+            return None
+
+    n = detect_threads()
+    if n <= 1 or len(which) < 2:
+        yield from map(one, which)
+        return
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(n, thread_name_prefix="find_dots") as ex:
+        yield from ex.map(one, which)
+
+
+def detect_threads() -> int:
+    """Threads that find the dots of the views of a card: numba's thread count (the
+    ``NUMBA_NUM_THREADS`` limit the batch workers set as well), 1 where numba's threading
+    layer is its ``workqueue``, which must not be entered from two threads at once."""
+    import numba
+
+    try:
+        if numba.threading_layer() == "workqueue":
+            return 1
+    except ValueError:  # no parallel kernel has run yet: the layer is not chosen
+        return 1
+    return max(1, int(numba.get_num_threads()))
+
+
+def _local_affine(known: list[tuple[int, int]], pos: dict, node: tuple[int, int]
+                  ) -> tuple[float, float] | None:
+    """Position ``(x, y)`` px predicted at grid node ``node`` by the least-squares affine
+    map ``position = c + i a1 + j a2`` of the nodes ``known`` (at least 3) and their
+    positions ``pos``; None when the known nodes are collinear (rank < 2).
+
+    The 3 x 3 normal equations of ``[1, i, j]`` are integer, so the rank test (the
+    Cauchy-Schwarz determinant of the centred indices) and the weights of the
+    prediction are exact; it is the fit ``numpy.linalg.lstsq`` makes, to rounding."""
+    n = len(known)
+    si = sj = sii = sjj = sij = 0
+    sx = sy = six = siy = sjx = sjy = 0.0
+    for p, q in known:
+        x, y = pos[(p, q)]
+        si += p
+        sj += q
+        sii += p * p
+        sjj += q * q
+        sij += p * q
+        sx += x
+        sy += y
+        six += p * x
+        siy += p * y
+        sjx += q * x
+        sjy += q * y
+    cii, cjj, cij = n * sii - si * si, n * sjj - sj * sj, n * sij - si * sj
+    if cii * cjj - cij * cij <= 0:
+        return None
+    # w = M^-1 (1, i, j) for M = [[n, si, sj], [si, sii, sij], [sj, sij, sjj]] (cofactors)
+    m00, m01, m02 = sii * sjj - sij * sij, sj * sij - si * sjj, si * sij - sj * sii
+    m11, m12, m22 = n * sjj - sj * sj, si * sj - n * sij, n * sii - si * si
+    det = n * m00 + si * m01 + sj * m02
+    a, b = node
+    w0 = (m00 + m01 * a + m02 * b) / det
+    w1 = (m01 + m11 * a + m12 * b) / det
+    w2 = (m02 + m12 * a + m22 * b) / det
+    return (w0 * sx + w1 * six + w2 * sjx, w0 * sy + w1 * siy + w2 * sjy)
 
 
 def _view_label(views, m: int) -> str:

@@ -34,7 +34,10 @@ if TYPE_CHECKING:
 
     from plenoptrack.camera import Camera
 
-__all__ = ["DLFC"]
+__all__ = ["DLFC", "TAIL_FROM"]
+
+#: Inputs ``(X, Y, Z, u, v)`` from this one on are constant per (target plane, view).
+TAIL_FROM = 2
 
 
 @dataclass
@@ -86,7 +89,9 @@ class DLFC(PolynomialModel, LightFieldModel):
         xyz = np.asarray(xyz, dtype=float)
         check_planes(xyz[:, 2], order, "DLFC")
         x = np.column_stack([xyz, np.asarray(uv, dtype=float)])
-        poly = Polynomial.fit(x, np.asarray(st, dtype=float), order, what="DLFC")
+        # (Z, u, v) is one of the few (plane, view) pairs: summed by grouped moments
+        poly = Polynomial.fit(x, np.asarray(st, dtype=float), order, what="DLFC",
+                              tail_from=TAIL_FROM)
         return cls(poly, np.column_stack([xyz.min(axis=0), xyz.max(axis=0)]))
 
     @classmethod

@@ -17,7 +17,6 @@ References
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -30,9 +29,15 @@ from plenoptrack.calibration.models._polynomial_kernels import (
     eval_chain_serial,
     eval_jac_generic,
 )
+from plenoptrack.calibration.models.normal_equations import (
+    monomials,
+    normal_equations,
+    row_groups,
+)
 from plenoptrack.errors import PlenoptrackError
 
-__all__ = ["Polynomial", "PolynomialModel", "check_planes", "exponents"]
+__all__ = ["NORMAL_MAX_CONDITION", "Polynomial", "PolynomialModel", "check_planes",
+           "exponents", "normalisation"]
 
 
 def check_planes(z_mm: np.ndarray, order: int, what: str) -> None:
@@ -51,6 +56,28 @@ def check_planes(z_mm: np.ndarray, order: int, what: str) -> None:
             f"over-determined in Z (Hall (2019) Appendix B)")
 
 
+#: Largest condition number of the normalised design at which a fit solves its normal
+#: equations (above it: an SVD least-squares solve of the rows).
+NORMAL_MAX_CONDITION = 1e5
+
+
+def normalisation(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Centre and half-range (n_in,) of inputs ``x`` (N, n_in), physical units: a fit
+    normalises them as ``(x - centre) / scale`` (a constant input gets scale 1)."""
+    x = np.asarray(x, dtype=float)
+    lo, hi = x.min(axis=0), x.max(axis=0)
+    centre = 0.5 * (lo + hi)
+    scale = 0.5 * (hi - lo)
+    scale[scale == 0] = 1.0
+    return centre, scale
+
+
+def _rank_message(what: str, rank: int, n_terms: int, order: int) -> str:
+    return (f"{what}: the least-squares system is rank deficient (rank {rank} of "
+            f"{n_terms} terms); the observations do not span the volume for an "
+            f"order-{order} polynomial (more planes or a lower order are needed)")
+
+
 def exponents(n_in: int, order: int) -> np.ndarray:
     """Exponent table (n_terms, n_in) of all monomials of total degree <= ``order``.
 
@@ -58,14 +85,7 @@ def exponents(n_in: int, order: int) -> np.ndarray:
     """
     if not 1 <= order <= 6:
         raise PlenoptrackError(f"polynomial order must be between 1 and 6, got {order}")
-    rows = []
-    for deg in range(order + 1):
-        for combo in itertools.combinations_with_replacement(range(n_in), deg):
-            e = np.zeros(n_in, dtype=np.int64)
-            for k in combo:
-                e[k] += 1
-            rows.append(e)
-    return np.array(rows)
+    return monomials(n_in, order)
 
 
 @dataclass
@@ -154,18 +174,34 @@ class Polynomial:
         head = np.atleast_2d(np.asarray(head, dtype=float))
         tail = np.atleast_2d(np.asarray(tail, dtype=float))
         nh = head.shape[1]
-        if tail.shape[1] == 2:  # hash-based grouping (np.unique(axis=0) sorts: 30x slower)
+        # hash-based grouping (np.unique(axis=0) sorts: 30x slower)
+        if tail.shape[1] == 2:
             import pandas as pd
 
             inv, keys = pd.factorize(tail[:, 0] + 1j * tail[:, 1])
             uniq = np.column_stack([keys.real, keys.imag])
         else:
-            uniq, inv = np.unique(tail, axis=0, return_inverse=True)
+            found = row_groups(np.zeros(len(tail), dtype=np.int64), 1, tail)
+            if found is not None:
+                inv, uniq = found[0], tail[found[1]]
+            else:
+                uniq, inv = np.unique(tail, axis=0, return_inverse=True)
         if max_groups is not None and len(uniq) > max_groups:
             return None
-        red, red_exps = self._reduced(np.ascontiguousarray(uniq), nh)
-        qh = np.ascontiguousarray((head - self.in_centre[:nh]) / self.in_scale[:nh])
-        return _eval_jac(qh, np.ascontiguousarray(inv.ravel(), dtype=np.int64),
+        qh = (head - self.in_centre[:nh]) / self.in_scale[:nh]
+        return self.evaluate_grouped(qh, inv, uniq, n_jac=n_jac)
+
+    def evaluate_grouped(self, q_head: np.ndarray, groups: np.ndarray, tails: np.ndarray, *,
+                         n_jac: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`evaluate_fixed_tail` of inputs already normalised and grouped: ``q_head``
+        (N, n_head) the normalised head inputs, row ``r``'s tail ``tails[groups[r]]``
+        (``tails`` (U, n_tail) physical units). For callers that evaluate many
+        polynomials of one normalisation at the same inputs (the refits of
+        :class:`~plenoptrack.calibration.models.fitting.PlaneFits`)."""
+        nh = q_head.shape[1]
+        red, red_exps = self._reduced(np.ascontiguousarray(tails, dtype=float), nh)
+        return _eval_jac(np.ascontiguousarray(q_head, dtype=float),
+                         np.ascontiguousarray(np.ravel(groups), dtype=np.int64),
                          np.ascontiguousarray(red), red_exps, 1.0 / self.in_scale[:nh],
                          int(n_jac))
 
@@ -201,11 +237,15 @@ class Polynomial:
 
     @classmethod
     def fit(cls, x: np.ndarray, y: np.ndarray, order: int, *, what: str = "mapping",
-            weights: np.ndarray | None = None) -> Polynomial:
+            weights: np.ndarray | None = None, tail_from: int | None = None) -> Polynomial:
         """Least-squares fit of ``y (N, n_out)`` on ``x (N, n_in)``.
 
-        Raises a clear error when there are fewer observations than terms or the
-        normalised system is rank deficient (e.g. too few distinct planes).
+        The normal equations are summed in bounded memory
+        (:func:`~plenoptrack.calibration.models.normal_equations.normal_equations`;
+        ``tail_from``: inputs ``tail_from ..`` take few distinct values, as a DLFC's
+        ``(Z, u, v)``, and are summed by grouped moments). Raises a clear error when
+        there are fewer observations than terms or the normalised system is rank
+        deficient (e.g. too few distinct planes).
         """
         x = np.asarray(x, dtype=float)
         y = np.asarray(y, dtype=float)
@@ -217,38 +257,59 @@ class Polynomial:
                 f"{what}: {len(x)} observations cannot determine the {len(exps)} terms of an "
                 f"order-{order} polynomial"
             )
-        lo, hi = x.min(axis=0), x.max(axis=0)
-        centre = 0.5 * (lo + hi)
-        scale = 0.5 * (hi - lo)
-        scale[scale == 0] = 1.0
+        centre, scale = normalisation(x)
         poly = cls(order, exps, centre, scale, np.zeros((len(exps), y.shape[1])))
-        a = poly.design(x)
-        if weights is not None:
-            w = np.sqrt(np.asarray(weights, dtype=float))[:, None]
-            a_w, y_w = a * w, y * w
+        q = np.array(x, dtype=np.float64, order="C")  # normalised in place
+        q -= centre
+        q /= scale
+        ata, aty = normal_equations(q, y, exps, tail_from=tail_from, weights=weights)
+        solved = poly.solve_normal(ata[0], aty[0], what=what)
+        if solved:
+            del q
         else:
-            a_w, y_w = a, y
-        # normal equations (fast; the normalised system is well conditioned) unless the
-        # conditioning says otherwise, then an SVD least-squares solve with a rank check
-        ata = a_w.T @ a_w
+            # too ill-conditioned for the normal equations: an SVD solve of the rows
+            a = design_matrix(q, exps)
+            if weights is not None:
+                w = np.sqrt(np.asarray(weights, dtype=float))[:, None]
+                a_w, y_w = a * w, y * w
+            else:
+                a_w, y_w = a, y
+            coef, _, rank, sv = np.linalg.lstsq(a_w, y_w, rcond=None)
+            if rank < len(exps):
+                raise PlenoptrackError(_rank_message(what, rank, len(exps), order))
+            poly.coef = coef
+            poly.condition_number = float(sv[0] / sv[-1])
+        poly.rms = poly.rms_of(x, y, tail_from=tail_from)
+        return poly
+
+    def solve_normal(self, ata: np.ndarray, aty: np.ndarray, *, what: str = "mapping"
+                     ) -> bool:
+        """Set ``coef`` and ``condition_number`` from the normal equations ``ata`` (n_terms,
+        n_terms) and ``aty`` (n_terms, n_out) of this polynomial's normalised monomials.
+
+        Returns False (and changes nothing) when the system is too ill-conditioned for
+        them (condition number of the normalised design >= :data:`NORMAL_MAX_CONDITION`):
+        the fit then needs an SVD solve of the rows. Raises where ``ata`` has no positive
+        eigenvalue bound (rank deficient)."""
         ev = np.linalg.eigvalsh(ata)
         cond = float(np.sqrt(ev[-1] / ev[0])) if ev[0] > 0 else np.inf
-        rank = len(exps)
-        if cond < 1e5:
-            coef = np.linalg.solve(ata, a_w.T @ y_w)
-            sv = np.array([np.sqrt(ev[-1]), np.sqrt(ev[0])])
-        else:
-            coef, _, rank, sv = np.linalg.lstsq(a_w, y_w, rcond=None)
-        if rank < len(exps):
-            raise PlenoptrackError(
-                f"{what}: the least-squares system is rank deficient (rank {rank} of "
-                f"{len(exps)} terms); the observations do not span the volume for an "
-                f"order-{order} polynomial (more planes or a lower order are needed)"
-            )
-        poly.coef = coef
-        poly.condition_number = float(sv[0] / sv[-1])
-        poly.rms = np.sqrt(np.mean((a @ coef - y) ** 2, axis=0))
-        return poly
+        if not cond < NORMAL_MAX_CONDITION:
+            return False
+        self.coef = np.linalg.solve(ata, aty)
+        self.condition_number = float(np.sqrt(ev[-1]) / np.sqrt(ev[0]))
+        return True
+
+    def rms_of(self, x: np.ndarray, y: np.ndarray, *, tail_from: int | None = None
+               ) -> np.ndarray:
+        """Root-mean-square residual (n_out,) of ``y`` (N, n_out) at inputs ``x`` (N, n_in),
+        physical units (``tail_from``: as :meth:`fit`, evaluated per distinct tail)."""
+        y = np.asarray(y, dtype=float).reshape(len(x), -1)
+        val = None
+        if tail_from is not None and 0 < tail_from < self.n_in:
+            val = self.evaluate_fixed_tail(x[:, :tail_from], x[:, tail_from:], n_jac=0,
+                                           max_groups=max(len(x) // 8, 1))
+        val = self(x) if val is None else val[0]
+        return np.sqrt(np.mean((val - y) ** 2, axis=0))
 
     def to_dict(self) -> dict[str, Any]:
         return {
