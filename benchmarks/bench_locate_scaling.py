@@ -626,7 +626,8 @@ def _save(rows: list[dict], rigs: dict, a, maxrss: float) -> None:
                f"retained (as the CLI); process ru_maxrss {maxrss:.0f} MiB",
                "peak_rss_mib: VmHWM reset before each case, so it includes the heap kept "
                "from earlier cases"],
-        data={"rows": rows, "ru_maxrss_mib": maxrss})
+        data={"rows": rows, "ru_maxrss_mib": maxrss,
+              "loadavg": round(os.getloadavg()[0], 2)})
     print(f"-> {out}")
 
 
