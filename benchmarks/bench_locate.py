@@ -77,14 +77,17 @@ def field_mm(cam: Camera) -> tuple[float, float]:
             cam.sensor.height_px * cam.sensor.pixel_pitch_mm / mag)
 
 
-def _cached_rig(name: str, cam: Camera, rays: int) -> tuple[MicrolensGrid, CalibrationFile,
-                                                             np.ndarray]:
-    """A distorted, tilted rig's grid, DLFC and white image (calibrated once, cached)."""
+def _cached_rig(name: str, cam: Camera, rays: int, *,
+                z_range_mm: tuple[float, float] = (-10.0, 10.0),
+                tilt_deg: tuple[float, float] = TILT, planes: int = 11
+                ) -> tuple[MicrolensGrid, CalibrationFile, np.ndarray]:
+    """A distorted, tilted rig's grid, DLFC (``planes`` cards over ``z_range_mm``) and
+    white image (calibrated once, cached under ``CACHE / name``)."""
     d = CACHE / name
     if not (d / "cal.json").exists():
         t = time.perf_counter()
-        rig = simulated_calibration(cam, tilt_deg=TILT, z_range_mm=(-10.0, 10.0), planes=11,
-                                    rays_per_pixel=rays)
+        rig = simulated_calibration(cam, tilt_deg=tilt_deg, z_range_mm=z_range_mm,
+                                    planes=planes, rays_per_pixel=rays)
         d.mkdir(parents=True, exist_ok=True)
         rig.grid.save(d / "mla.json")
         write_tiff(d / "white.tif", rig.white)

@@ -148,27 +148,15 @@ RIGS = {
 
 
 def load_rig(name: str):
-    """Grid, calibration and white image of rig ``name`` (calibrated once and cached)."""
+    """Grid, calibration and white image of rig ``name`` (calibrated once and cached by
+    ``bench_locate._cached_rig``)."""
     if name in ("rig1600", "rig6600"):
         return _rig(name)
-    from plenoptrack.calibration.file import CalibrationFile
-    from plenoptrack.evaluate import simulated_calibration
-    from plenoptrack.mla.grid import MicrolensGrid
+    import bench_locate
 
-    spec, d = RIGS[name], CACHE / name
-    if not (d / "cal.json").exists():
-        t = time.perf_counter()
-        rig = simulated_calibration(spec.camera(), tilt_deg=spec.tilt_deg,
-                                    z_range_mm=spec.cards_mm, planes=spec.planes,
-                                    rays_per_pixel=spec.rays)
-        d.mkdir(parents=True, exist_ok=True)
-        rig.grid.save(d / "mla.json")
-        write_tiff(d / "white.tif", rig.white)
-        rig.calibration.save(d / "cal.json")  # written last: marks the cache complete
-        print(f"made and calibrated the {name} rig in {time.perf_counter() - t:.0f} s "
-              f"-> {d}", flush=True)
-    grid = MicrolensGrid.load(d / "mla.json")
-    return grid, CalibrationFile.load(d / "cal.json", grid), read_image(d / "white.tif")
+    spec = RIGS[name]
+    return bench_locate._cached_rig(name, spec.camera(), spec.rays, z_range_mm=spec.cards_mm,
+                                    tilt_deg=spec.tilt_deg, planes=spec.planes)
 
 
 @dataclass(frozen=True)

@@ -401,7 +401,7 @@ def test_dot_table_groups_the_observations_as_pandas_does(rig_a):
 
 def test_noise_table_is_the_median_by_aperture_ring():
     """The noise table's per-ring medians against a pandas group-by."""
-    from plenoptrack.calibration.models.fitting import _noise_of_residuals
+    from plenoptrack.calibration.models.fitting import _Rings
 
     rng = np.random.default_rng(1)
     du = np.array([(a, b) for a in range(-3, 4) for b in range(-3, 4) if a * a + b * b < 10])
@@ -412,7 +412,7 @@ def test_noise_table_is_the_median_by_aperture_ring():
     g = pd.DataFrame({"rho": np.repeat(rho, 2), "r": np.abs(res).ravel()}).groupby(
         "rho").r.median() * 1.4826
     g = g[g > 0]
-    got = _noise_of_residuals(res, uv)
+    got = _Rings(uv).noise(res)
     np.testing.assert_array_equal(got, np.column_stack([g.index.to_numpy(float),
                                                         g.to_numpy(float)]))
 

@@ -422,3 +422,19 @@ def test_images_touching_another_particle_released(rig):
     assert (res.particles["n_views"] >= LocateParams().min_views).all()
     im = res.images
     assert res.info.n_unassigned == int(((im.particle < 0) & ~im.superseded).sum())
+    # afterwards no particle holds a (non-deblended) image where its predicted image
+    # touches another particle's (2 % slack: the particles moved when re-triangulated)
+    uv = np.unique(im[["view", "u_mm", "v_mm"]].to_numpy(), axis=0)
+    xyz = res.particles[["x_mm", "y_mm", "z_mm"]].to_numpy(float)
+    pred = rig.calibration.model.project(np.repeat(xyz, len(uv), axis=0),
+                                         np.tile(uv[:, 1:], (len(xyz), 1))
+                                         ).reshape(len(xyz), len(uv), 2)
+    held = im[(im.particle >= 0) & ~im.deblended]
+    mag = abs(rig.camera.main_lens.magnification)
+    r = (im[im.particle >= 0].groupby("particle").radius_mm.median()
+         .reindex(range(len(xyz))).to_numpy() * mag)
+    for p, v in zip(held.particle.to_numpy(), held.view.to_numpy(), strict=True):
+        k = int(np.flatnonzero(uv[:, 0] == v)[0])
+        d = np.hypot(*(pred[:, k] - pred[p, k]).T)
+        d[p] = np.inf
+        assert (d >= 0.98 * (r[p] + r)).all(), (p, v)

@@ -35,7 +35,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from plenoptrack.locate.pool import NO_IMAGE, Owner, ParticlePool
-from plenoptrack.locate.triangulate import FrameGeometry, triangulate
+from plenoptrack.locate.triangulate import FrameGeometry, predictions, triangulate
 
 __all__ = ["drop_duplicates", "drop_fragments", "drop_inconsistent", "drop_merged_ghosts",
            "drop_weak", "release_overlapped"]
@@ -379,12 +379,8 @@ def _live_predictions(pool: ParticlePool, frame: FrameGeometry, magnification: f
     """Particles with a position and images, their predicted image centres in every view
     ``(L, n_views, 2)`` (microlens plane, mm), their median image radius there (mm) and
     the radius of every image (mm)."""
-    n_v = frame.n_views
     live = np.flatnonzero((pool.members >= 0).any(axis=1) & np.isfinite(pool.tri.xyz[:, 0]))
     rad = pool.images["radius_mm"].to_numpy(float) * abs(magnification)
     m = pool.members[live]
     r_p = np.nanmedian(np.where(m >= 0, rad[np.maximum(m, 0)], np.nan), axis=1)
-    pred = frame.model.project(np.repeat(pool.tri.xyz[live], n_v, axis=0),
-                               np.tile(frame.uv_views, (len(live), 1))
-                               ).reshape(len(live), n_v, 2)
-    return live, pred, r_p, rad
+    return live, predictions(pool, frame, live), r_p, rad

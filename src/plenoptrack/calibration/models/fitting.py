@@ -142,13 +142,7 @@ def noise_table(model: LightFieldModel, xyz: np.ndarray, uv: np.ndarray,
     ring) and ``1.4826 * median |residual|`` per coordinate there (mm). Triangulation
     weights observations by its inverse.
     """
-    return _noise_of_residuals(model.project(xyz, uv) - st, uv)
-
-
-def _noise_of_residuals(res: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """:func:`noise_table` from the residuals ``res`` (N, 2) mm of the observations seen
-    through aperture points ``uv`` (N, 2) mm."""
-    return _Rings(uv).noise(res)
+    return _Rings(uv).noise(model.project(xyz, uv) - st)
 
 
 class _Rings:
