@@ -5,12 +5,14 @@ in <= 30 s, and from 11 full 6600 x 4400 images (``seed_camera()``) in <= 3 min,
 2-core machine; from 11 full-size cards that fill the sensor as users make them
 (``full-dense``: 0.8 mm spacing, 0.4 mm dots, the default of
 ``plenoptrack.evaluate.simulated_calibration``; ~62 000 dots, 4.5 million observations)
-in <= 120 s and <= 3 GB peak memory (issue 16). Timed: the calibration itself --
+in <= 120 s and <= 3 GB peak memory (issue 16), on the seed's optics and on a second rig
+(``full-dense-rect``: rectangular MLA turned 0.8 deg, M -0.4, k1 -0.03, tilt (2, 1.5) deg,
+cards over -13 .. 13 mm). Timed: the calibration itself --
 measuring the targets (read, decode, perspective views, per-view dot detection, plane
 reconciliation, and for VDW the focal stacks), the DLFC's per-plane normal equations,
 the order selection, the fit, and the leave-one-plane-out diagnostics -- not the
-rendering: the images are rendered once (distortion k1 = 0.05, tilt (3, -2) deg,
-Z = -10 .. 10 mm) and cached as TIFFs in a folder (default
+rendering: the images are rendered once (except where a rig says otherwise distortion
+k1 = 0.05, tilt (3, -2) deg, Z = -10 .. 10 mm) and cached as TIFFs in a folder (default
 ``$TMPDIR/plenoptrack-bench-cal``). The process keeps freed memory for reuse, as the
 command line does (``plenoptrack.runtime.retain_freed_memory``).
 
@@ -19,6 +21,7 @@ Usage::
     python benchmarks/bench_calibration.py                 # 1.7 MP only
     python benchmarks/bench_calibration.py --size full     # 29 MP (renders ~2 min once)
     python benchmarks/bench_calibration.py --size full-dense --methods dlfc
+    python benchmarks/bench_calibration.py --size full-dense-rect --methods dlfc
     python benchmarks/bench_calibration.py --size both --methods dlfc
 
 Printed per size: per-stage seconds (read, decode, views, detect, reconcile, focal
@@ -44,13 +47,15 @@ import gc
 import tempfile
 import time
 from collections import defaultdict
-from dataclasses import replace
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 
 from plenoptrack.calibration import fit as F
 from plenoptrack.calibration.models.fitting import plane_fits
+from plenoptrack.camera import Camera
 from plenoptrack.io import read_image, write_tiff
 from plenoptrack.runtime import retain_freed_memory
 from plenoptrack.simulate import DotCard, White, ideal_grid, render, seed_camera, small_camera
@@ -116,43 +121,71 @@ for _stage, _attr, _ in STAGES:
     if _attr in _MEASURE:
         _MEASURE[_attr] = _timed(_stage, _MEASURE[_attr])
 
+@dataclass(frozen=True)
+class Setup:
+    """One benchmark rig: camera, card pattern, pose and rendering (rendered once, cached)."""
+
+    camera: Callable[[], Camera]
+    spacing_mm: float  # dot spacing
+    dot_mm: float  # dot diameter
+    rays: int  # rays per pixel
+    k1: float = 0.05  # radial distortion
+    tilt_deg: tuple[float, float] = (3.0, -2.0)
+    cards_mm: tuple[float, float] = (-10.0, 10.0)  # first and last card's depth
+    rotation_deg: float = 0.0  # MLA rotation
+
+    def describe(self, cam: Camera) -> str:
+        mla = cam.microlens_array
+        return (f"{cam.sensor.width_px} x {cam.sensor.height_px} px, {mla.layout} MLA turned "
+                f"{self.rotation_deg:g} deg, M {cam.main_lens.magnification:g}, k1 "
+                f"{self.k1:g}, tilt ({self.tilt_deg[0]:g}, {self.tilt_deg[1]:g}) deg, cards z "
+                f"{self.cards_mm[0]:g} .. {self.cards_mm[1]:g} mm (spacing "
+                f"{self.spacing_mm} mm, dots {self.dot_mm} mm, {self.rays} rays per pixel)")
+
+
 SIZES = {
-    # name: (camera, spacing mm, dot diameter mm, rays per pixel)
-    "small": (lambda: small_camera(), 0.8, 0.4, 16),
-    "full": (lambda: seed_camera(), 2.0, 1.0, 4),
+    "small": Setup(lambda: small_camera(), 0.8, 0.4, 16),
+    "full": Setup(lambda: seed_camera(), 2.0, 1.0, 4),
     # the card that fills the sensor as users make them (the default of
     # plenoptrack.evaluate.simulated_calibration): ~6x the dots of "full"
-    "full-dense": (lambda: seed_camera(), 0.8, 0.4, 4),
+    "full-dense": Setup(lambda: seed_camera(), 0.8, 0.4, 4),
+    # the same cards on a second rig (bench_locate_scaling.py's rect6600): rectangular MLA
+    # turned 0.8 deg, M -0.4, other distortion and tilt, cards over the whole -13 .. 13 mm
+    "full-dense-rect": Setup(lambda: seed_camera(magnification=-0.4, layout="rectangular"),
+                             0.8, 0.4, 4, k1=-0.03, tilt_deg=(2.0, 1.5),
+                             cards_mm=(-13.0, 13.0), rotation_deg=0.8),
 }
 #: Targets per size: total seconds per method, and peak resident memory, GB (1e9 bytes;
 #: only where the issue sets one: issue 16 item 4, 11 full-size cards filling the sensor).
-LIMITS_S = {"small": 30.0, "full": 180.0, "full-dense": 120.0}
-LIMITS_GB = {"full-dense": 3.0}
+LIMITS_S = {"small": 30.0, "full": 180.0, "full-dense": 120.0, "full-dense-rect": 120.0}
+LIMITS_GB = {"full-dense": 3.0, "full-dense-rect": 3.0}
 
 
-def _camera(size: str):
-    cam = SIZES[size][0]()
-    return replace(cam, main_lens=replace(cam.main_lens, distortion_k1=0.05))
+def _camera(size: str) -> Camera:
+    st = SIZES[size]
+    cam = st.camera()
+    return replace(cam, main_lens=replace(cam.main_lens, distortion_k1=st.k1),
+                   microlens_array=replace(cam.microlens_array, rotation_deg=st.rotation_deg))
 
 
 def render_series(size: str, folder: Path, n_planes: int = 11):
     """Render (once) the white image and the card series; return targets, white, camera."""
     cam = _camera(size)
-    _, spacing, diam, rays = SIZES[size]
+    st = SIZES[size]
     folder.mkdir(parents=True, exist_ok=True)
     wp = folder / "white.tif"
     if not wp.exists():
         t = time.perf_counter()
-        img = render(cam, White(), noise=False, rays_per_pixel=rays).image
+        img = render(cam, White(), noise=False, rays_per_pixel=st.rays).image
         write_tiff(wp, np.rint(img).astype(np.uint16))
         print(f"  rendered white in {time.perf_counter() - t:.1f} s", flush=True)
     targets = []
-    for k, z in enumerate(np.linspace(-10, 10, n_planes)):
+    for k, z in enumerate(np.linspace(*st.cards_mm, n_planes)):
         p = folder / f"card_z{z:+06.2f}mm.tif"
         if not p.exists():
             t = time.perf_counter()
-            r = render(cam, DotCard(float(z), spacing, diam), noise=True, rays_per_pixel=rays,
-                       tilt_deg=(3.0, -2.0), seed=k)
+            r = render(cam, DotCard(float(z), st.spacing_mm, st.dot_mm), noise=True,
+                       rays_per_pixel=st.rays, tilt_deg=st.tilt_deg, seed=k)
             write_tiff(p, np.rint(r.image).astype(np.uint16))
             print(f"  rendered {p.name} in {time.perf_counter() - t:.1f} s", flush=True)
         targets.append(F.TargetImage(p, float(z)))
@@ -163,7 +196,7 @@ def bench(size: str, folder: Path, methods: list[str]) -> dict[str, float]:
     targets, white, cam = render_series(size, folder)
     grid = ideal_grid(cam)
     res = cam.resolution()
-    spacing = SIZES[size][1]
+    spacing = SIZES[size].spacing_mm
     h, w = cam.sensor.height_px, cam.sensor.width_px
     print(f"\n== {size}: {w} x {h} px ({w * h / 1e6:.1f} MP), {len(targets)} images, "
           f"dz {res.dz_mm:.3f} mm, dx {res.dx_mm:.3f} mm")
@@ -215,7 +248,8 @@ def bench(size: str, folder: Path, methods: list[str]) -> dict[str, float]:
             x, y, z = (s[f"heldout_rms_{a}_mm"] for a in "xyz")
             print(f"   leave-one-plane-out RMS: x {x:.4f} y {y:.4f} z {z:.4f} mm = "
                   f"x {x / res.dx_mm:.3f} y {y / res.dx_mm:.3f} dx, z {z / res.dz_mm:.3f} dz")
-        records.append({"size": size, "width_px": w, "height_px": h, "images": len(targets),
+        records.append({"size": size, "rig": SIZES[size].describe(cam), "width_px": w,
+                        "height_px": h, "images": len(targets),
                         "dz_mm": res.dz_mm, "dx_mm": res.dx_mm, "method": method,
                         "order": order, "order_scores": scores, "total_s": total,
                         "measure_s": tm, "normal_equations_s": tne,
@@ -308,14 +342,10 @@ def _save(records: list[dict], size: str, methods: list[str], limits: dict) -> N
                               "fit_residual_um", "heldout_x_mm", "heldout_y_mm",
                               "heldout_z_mm", "heldout_x_dx", "heldout_y_dx", "heldout_z_dz"],
                              acc)],
-               notes=["rigs: " + "; ".join(
-                   f"{k} {r['width_px']} x {r['height_px']} px, {r['images']} cards z -10 .. "
-                   f"10 mm (spacing {SIZES[k][1]} mm, dots {SIZES[k][2]} mm, "
-                   f"{SIZES[k][3]} rays per pixel), dz {r['dz_mm']:.3f} mm, dx "
-                   f"{r['dx_mm']:.3f} mm" for k, r in rigs.items()),
-                      "every rig: radial distortion k1 = 0.05, camera tilt (3, -2) deg, card "
-                      "noise seeded by plane index; DLFC order chosen as calibrate(order="
-                      "'auto') does, order 3 for the other methods",
+               notes=["rigs: " + "; ".join(f"{k}: {r['rig']}, dz {r['dz_mm']:.3f} mm, dx "
+                                           f"{r['dx_mm']:.3f} mm" for k, r in rigs.items()),
+                      "every rig: 11 cards, noise seeded by plane index; DLFC order chosen "
+                      "as calibrate(order='auto') does, order 3 for the other methods",
                       "peak_gb: the largest resident-memory peak (VmHWM, GB = 1e9 bytes) of "
                       "the three phases (measure; normal equations, order selection and "
                       "fit; diagnostics); the process keeps freed memory for reuse, as the "

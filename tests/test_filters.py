@@ -16,8 +16,9 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from plenoptrack.calibration.models.base import LightFieldModel
 from plenoptrack.errors import ParameterError
-from plenoptrack.locate import filters
+from plenoptrack.locate import filters, triangulate
 from plenoptrack.locate.params import LocateParams
 from plenoptrack.locate.pool import NO_IMAGE, Owner, ParticlePool, Triangulated
 from plenoptrack.locate.triangulate import AddRule, FrameGeometry, find_missing_images
@@ -313,6 +314,59 @@ def test_an_image_nearer_to_another_particle_is_not_added():
     assert len(find_missing_images(pool, FRAME, rule)) == 0
     pool.dissolve(np.array([1]))
     assert len(find_missing_images(pool, FRAME, rule)) == 1
+
+
+class ToyLightField(LightFieldModel):
+    """:class:`ToyModel` as a light-field model: it triangulates (Table 14)."""
+
+    method = "toy"
+    volume = np.array([[-10.0, 10.0], [-10.0, 10.0], [-5.0, 5.0]])
+
+    def project(self, xyz, uv):
+        return ToyModel().project(xyz, uv)
+
+    def _params(self):
+        return {}
+
+    @classmethod
+    def _from_params(cls, d, volume):
+        return cls()
+
+
+def test_an_image_the_triangulation_rejected_is_not_added_again():
+    # A lacks the central view; the free image there lies 0.1 mm from its prediction:
+    # within its reach (0.12 mm), but far outside the scatter of its other images, so
+    # Table 14's rejection drops it again. Adding it back every pass went round in that
+    # loop.
+    frame = replace(FRAME, model=ToyLightField())
+    others = ALL[:4] + ALL[5:]
+    pool = _pool(P((0.0, 0.0, 2.0), views=others, free=(4,), free_offset=(0.1, 0.0),
+                   rms=0.02))
+    rng = np.random.default_rng(1)
+    pool.images.loc[:7, ["s_mm", "t_mm"]] += rng.normal(0.0, 1e-3, (8, 2))  # its scatter
+    pool.extend(pool.images[:0])  # (re-indexes the positions)
+    rule = AddRule(radius_mm=0.12, rms_factor=0.0)
+    image = int(pool.free[0])
+    calls = []
+    seen = triangulate.find_missing_images
+
+    def counted(*a, **kw):
+        calls.append(1)
+        return seen(*a, **kw)
+
+    triangulate.find_missing_images = counted
+    try:
+        added = triangulate.attach_free(pool, frame, rule, min_views=3)
+    finally:
+        triangulate.find_missing_images = seen
+    assert added == 1 and pool.owner[image] == Owner.FREE  # added once, rejected once
+    assert (0, image) in pool.rejected and len(calls) == 2  # the second pass found nothing
+    assert pool.members[0, 4] == NO_IMAGE and (pool.members[0, list(others)] >= 0).all()
+    # another particle may still take it
+    other = _pool(P((0.0, 0.0, 2.0), views=others, free=(4,), free_offset=(0.1, 0.0),
+                    rms=0.02))
+    other.rejected = {(1, image)}
+    assert _pairs(find_missing_images(other, FRAME, rule)) == [(0, 4)]
 
 
 # --------------------------------------------------------------------------- parameters

@@ -119,6 +119,10 @@ class ParticlePool:
         ``(xyz, st)``: the positions ``(P, 3)`` at which each particle row was last
         projected into every view, and the projections ``(P, n_views, 2)``, mm (kept
         between the calls of Table 15; :func:`plenoptrack.locate.triangulate.predictions`).
+    rejected : set of (int, int)
+        ``(particle row, image)`` pairs the triangulation's rejection of discrepant views
+        took apart (Table 14): Table 15 does not give that image to that particle again
+        (it would be dropped again, and the adding passes went round in that loop).
     """
 
     images: pd.DataFrame
@@ -129,6 +133,7 @@ class ParticlePool:
     st: np.ndarray = field(init=False)
     tri: Triangulated | None = None
     predicted: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
+    rejected: set[tuple[int, int]] = field(default_factory=set, repr=False)
 
     def __post_init__(self) -> None:
         self.owner = np.full(len(self.images), Owner.FREE, dtype=np.int64)

@@ -116,6 +116,8 @@ def triangulate(pool: ParticlePool, frame: FrameGeometry, rows: np.ndarray, *,
     b = frame.model.triangulate_many(uv, st, mask, x0=x0, min_views=min(min_views, 3))
     dropped = mask & ~b.used
     owner[m[dropped]] = Owner.FREE
+    pr, pv = np.nonzero(dropped)
+    pool.rejected.update(zip(rows[pr].tolist(), m[pr, pv].tolist(), strict=True))
     members[rows] = np.where(b.used, m, NO_IMAGE)
     tri.xyz[rows], tri.cov[rows], tri.rms[rows] = b.xyz, b.cov, b.rms
     norm = np.hypot(b.residuals[..., 0], b.residuals[..., 1])
@@ -206,7 +208,8 @@ def find_missing_images(pool: ParticlePool, frame: FrameGeometry, rule: AddRule
     and no other particle is nearer to it in that view -- by its prediction there, or by
     the image it holds there: otherwise it is the other's image, or the merged image of
     both, and measures neither (a particle's reach grows with its RMS, and merged images
-    taken so would pull it further off). ``pool`` is not changed.
+    taken so would pull it further off) -- and never an image this particle's
+    triangulation rejected before (``pool.rejected``). ``pool`` is not changed.
     """
     members, tri = pool.members, pool.tri
     free = pool.free
@@ -225,6 +228,7 @@ def find_missing_images(pool: ParticlePool, frame: FrameGeometry, rule: AddRule
     lim = np.maximum(rule.radius_mm,
                      rule.rms_factor * np.nan_to_num(tri.rms[order[li]], nan=0.0))
     taken = np.zeros(len(pool.owner), dtype=bool)
+    rejected = pool.rejected
     out: list[tuple[int, int, int]] = []
     for v in np.unique(vi):  # per view, all predictions at once
         fv = free[pool.view_of[free] == v]
@@ -244,8 +248,8 @@ def find_missing_images(pool: ParticlePool, frame: FrameGeometry, rule: AddRule
             if who[nk] != p and nd < dn:
                 continue
             img = int(fv[kk])
-            if taken[img]:  # by a more confident particle
-                continue
+            if taken[img] or (p, img) in rejected:  # by a more confident particle, or
+                continue  # rejected by this one's triangulation before
             taken[img] = True
             out.append((p, int(v), img))
     if not out:
