@@ -52,6 +52,28 @@ def machine() -> dict[str, Any]:
             "commit": commit}
 
 
+def speed_probe(repeats: int = 3) -> float:
+    """Seconds of a fixed single-threaded workload (a Python loop and a small matrix
+    product; the fastest of ``repeats``): how fast the machine is at this moment. On a
+    shared 2-core machine the same code runs up to 2.5x slower at one moment than at
+    another, so benchmarks record this beside their times to make runs comparable."""
+    import time
+
+    import numpy as np
+
+    a = np.random.default_rng(0).random((300, 300))
+    best = math.inf
+    for _ in range(repeats):
+        t = time.perf_counter()
+        s = 0
+        for i in range(300_000):
+            s += i
+        for _ in range(20):
+            a = np.tanh(a @ a / 300.0)
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
 def table(caption: str, columns: list[str], rows: list[list[Any]]) -> dict[str, Any]:
     """One table of figures (rows of plain numbers and strings)."""
     return {"caption": caption, "columns": list(columns), "rows": [list(r) for r in rows]}

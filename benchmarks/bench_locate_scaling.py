@@ -481,6 +481,9 @@ def main() -> None:
     params = LocateParams(**{k: type(getattr(LocateParams(), k))(v) for k, v in
                              (kv.split("=", 1) for kv in a.set)})
     rows, rigs = [], {}
+    from _results import speed_probe
+
+    probe = [speed_probe()]
     for rig in dict.fromkeys(c.rig for c in cases):
         grid, cal, white = load_rig(rig)
         rigs[rig] = RIGS[rig].describe()
@@ -522,8 +525,10 @@ def main() -> None:
         _save_counts(rows, a)
         return
     maxrss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(f"process peak (ru_maxrss) {maxrss:.0f} MiB; load average {os.getloadavg()[0]:.2f}")
-    _save(rows, rigs, a, maxrss)
+    probe.append(speed_probe())
+    print(f"process peak (ru_maxrss) {maxrss:.0f} MiB; load average {os.getloadavg()[0]:.2f}; "
+          f"speed probe {probe[0]:.3f} s at the start, {probe[1]:.3f} s at the end")
+    _save(rows, rigs, a, maxrss, probe)
 
 
 def _save_counts(rows: list[dict], a) -> None:
@@ -554,7 +559,7 @@ def _save_counts(rows: list[dict], a) -> None:
     print(f"-> {out}")
 
 
-def _save(rows: list[dict], rigs: dict, a, maxrss: float) -> None:
+def _save(rows: list[dict], rigs: dict, a, maxrss: float, probe: list[float]) -> None:
     from _results import rnd, save, table, variant
 
     stage_cols = [k[2:] for k in STAGES]
@@ -613,9 +618,12 @@ def _save(rows: list[dict], rigs: dict, a, maxrss: float) -> None:
                f"{a.reps} timed call(s) per case after one warm-up call per rig; freed memory "
                f"retained (as the CLI); process ru_maxrss {maxrss:.0f} MiB",
                "peak_rss_mib: VmHWM reset before each case, so it includes the heap kept "
-               "from earlier cases"],
+               "from earlier cases",
+               f"speed probe (_results.speed_probe, a fixed single-threaded workload): "
+               f"{probe[0]:.3f} s at the start, {probe[1]:.3f} s at the end of the run; "
+               f"times of runs are comparable where these are"],
         data={"rows": rows, "ru_maxrss_mib": maxrss,
-              "loadavg": round(os.getloadavg()[0], 2)})
+              "loadavg": round(os.getloadavg()[0], 2), "speed_probe_s": probe})
     print(f"-> {out}")
 
 

@@ -369,6 +369,30 @@ def test_an_image_the_triangulation_rejected_is_not_added_again():
     assert _pairs(find_missing_images(other, FRAME, rule)) == [(0, 4)]
 
 
+def test_particles_triangulated_again_by_the_release_are_tested_again(monkeypatch):
+    # release_overlapped (the last rule) triangulates particles again without the images
+    # it takes; where what is left is not one point's images (RMS 50 x the frame's median),
+    # the consistency rule dissolves the particle, as it would have before
+    from plenoptrack.locate import pipeline
+
+    params = replace(LocateParams(), magnification=MAG)
+    setup = pipeline._Setup(params=params, frame=FRAME, alphas=np.ones(1), aperture_mm=26.25,
+                            add=AddRule(radius_mm=0.0, rms_factor=0.0))
+    for worse in (False, True):
+        pool = _pool(*(P((3.0 * k, 0.0, 1.0)) for k in range(5)))
+
+        def release(pool, frame, *, magnification, min_views, worse=worse):
+            if worse:
+                pool.tri.rms[2] = 50e-3
+            return int(worse)
+
+        monkeypatch.setattr(filters, "release_overlapped", release)
+        info = pipeline.LocateInfo(focal_length_mm=105.0, f_number=4.0, magnification=MAG)
+        pipeline._reject(pool, setup, info)
+        assert _alive(pool) == ([0, 1, 3, 4] if worse else [0, 1, 2, 3, 4])
+        assert info.n_inconsistent_removed == int(worse)
+
+
 # --------------------------------------------------------------------------- parameters
 
 

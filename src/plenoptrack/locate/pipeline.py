@@ -505,6 +505,10 @@ def _reject(pool: ParticlePool, setup: _Setup, info: LocateInfo) -> None:
                                            min_views=params.min_views)
     info.n_overlap_released = filters.release_overlapped(
         pool, frame, magnification=params.magnification, min_views=params.min_views)
+    if info.n_overlap_released:  # the particles triangulated again are tested again
+        info.n_inconsistent_removed += filters.drop_inconsistent(
+            pool, frame, factor=params.inconsistent_factor,
+            floor_px=params.inconsistent_floor_px)
 
 
 def _tables(pool: ParticlePool, keep: np.ndarray, frame: FrameGeometry, views: Views,
