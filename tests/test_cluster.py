@@ -426,3 +426,37 @@ def test_fragments_of_one_particle_merged_when_wider_than_threshold():
             res = cluster_particle_images(df, alphas=ALPHAS, aperture_mm=0.6 * D)
         assert res.n_particles == 1 and res.n_merged_fragments >= 1, seed
         assert res.n_unassigned == 0
+
+
+def test_a_tight_cluster_among_left_over_images_needs_more_centres():
+    """What the rounds of the locator leave: a particle's images in 40 views among 400
+    left-overs spread over the field (fragments, merged images). With the default
+    ``k_factor`` (2) the k-means cell of the tight cluster takes in more left-overs than
+    the trimming allows and the particle is mostly lost; with the locator's last rounds'
+    ``LEFTOVER_K_FACTOR`` it is found every time, and no cluster is made of left-overs
+    alone."""
+    from plenoptrack.locate.pipeline import LEFTOVER_K_FACTOR
+
+    uvs = synthetic(1, seed=0)[0].groupby("view")[["u_mm", "v_mm"]].first().to_numpy()
+    found = {2.0: 0, LEFTOVER_K_FACTOR: 0}
+    for seed in range(8):
+        df, _ = synthetic(1, seed=seed, half_width=(6.0, 4.0))
+        rng = np.random.default_rng(100 + seed)
+        df = df[df.view.isin(rng.permutation(len(uvs))[:40])]
+        views = rng.integers(0, len(uvs), 400)
+        junk = pd.DataFrame({"view": views, "u_mm": uvs[views, 0], "v_mm": uvs[views, 1],
+                             "s_mm": rng.uniform(-4.5, 4.5, 400),
+                             "t_mm": rng.uniform(-3.0, 3.0, 400), "area_px": 40.0,
+                             "eccentricity": 0.1})
+        images = pd.concat([df, junk], ignore_index=True)
+        for k_factor in found:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # most images stay unassigned
+                res = cluster_particle_images(images, alphas=ALPHAS, aperture_mm=D,
+                                              k_factor=k_factor)
+            own = res.labels[:len(df)]
+            if (own >= 0).mean() > 0.8 and len(set(own[own >= 0])) == 1:
+                found[k_factor] += 1
+                assert res.n_particles == 1, (seed, k_factor)
+    assert found[LEFTOVER_K_FACTOR] == 8
+    assert found[2.0] <= 4

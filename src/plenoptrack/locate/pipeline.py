@@ -23,9 +23,11 @@ One raw frame -> a particles table, in the order of Hall (2019):
    e. particles seen in too few views or outside the depth limits are dissolved
       (:func:`plenoptrack.locate.filters.drop_weak`);
 
-4. (``deblend``) merged regions re-measured as unions of discs, and step 3 again;
+4. (``deblend``) merged regions re-measured as unions of discs, and step 3 again; then
+   step 3 once more on what is left, with more k-means centres (:data:`LEFTOVER_K_FACTOR`);
 5. the rejection rules (:mod:`plenoptrack.locate.filters`): inconsistent particles,
-   virtual particles of merged images, particles measured twice;
+   virtual particles of merged images, particles measured twice, images touching another
+   particle's (and the particles that loses tested for consistency again);
 6. in-plane size and shape from a small calibrated refocused patch using only the views
    where the particle was found (:func:`plenoptrack.locate.shape.measure_shapes`).
 
@@ -80,6 +82,19 @@ from plenoptrack.mla.grid import MicrolensGrid
 # LocateParams and confidence are defined in params / triangulate and re-exported here
 __all__ = ["PARTICLE_COLUMNS", "ClusterRound", "LocateInfo", "LocateParams", "LocateResult",
            "confidence", "frame_views", "locate", "locate_views"]
+
+#: ``k_factor`` of the clustering (:func:`~plenoptrack.locate.cluster.
+#: cluster_particle_images`) in the rounds that follow the rounds after deblending, once
+#: those have converged. What is left free then is mostly left-overs (fragments, merged
+#: images of located particles) spread over the field, and with the default factor (2)
+#: the k-means cell of a tight cluster of deblended discs takes in more of them than the
+#: trimming allows: spheres whose disc centres lay within a view pixel of the truth in
+#: 30-45 views were never clustered. ``benchmarks/bench_locate_scaling.py``: yield in the
+#: field 0.972 -> 0.976 on ``hex6600_n500_z13``, 0.980 -> 0.988 on ``rect6600_n500_z13``,
+#: sigma z unchanged. Using it in every round after the first also split the images of
+#: a pair on one line of sight into worse particles
+#: (``tests/test_locate.py::test_pair_on_one_line_of_sight_next_to_a_third``).
+LEFTOVER_K_FACTOR = 4.0
 
 #: columns of the particles table, in order
 PARTICLE_COLUMNS = [
@@ -359,6 +374,9 @@ def locate_views(views: Views, model: LightFieldModel, *,
         info.t_deblend_s = time.perf_counter() - td
         if n_new:
             _rounds(pool, setup, info, min_deblended=params.min_deblended_fraction)
+            # what the rounds leave is clustered again with more centres
+            _rounds(pool, setup, info, min_deblended=params.min_deblended_fraction,
+                    k_factor=LEFTOVER_K_FACTOR)
     _reject(pool, setup, info)
     keep = (np.flatnonzero((pool.members >= 0).any(axis=1)) if len(pool.members)
             else np.zeros(0, int))
@@ -405,13 +423,13 @@ def _depth_limits(model: LightFieldModel, z_lim) -> tuple[float, float]:
 
 
 def _rounds(pool: ParticlePool, setup: _Setup, info: LocateInfo,
-            min_deblended: float = 0.0) -> None:
+            min_deblended: float = 0.0, k_factor: float | None = None) -> None:
     """Steps 3a-3e of :func:`locate_views` until a round adds no particle that survives
     it (at most ``max_rounds``).
 
     ``min_deblended``: least fraction of a new particle's images that must be deblended
     disc centres (the rounds after deblending, :func:`~plenoptrack.locate.filters.
-    drop_fragments`)."""
+    drop_fragments`); ``k_factor``: the clustering's (default: its own)."""
     params, frame = setup.params, setup.frame
     for _round in range(params.max_rounds):
         free = pool.free
@@ -425,6 +443,7 @@ def _rounds(pool: ParticlePool, setup: _Setup, info: LocateInfo,
                                          min_views=params.min_views,
                                          restrict_shape=params.restrict_shape,
                                          seed=params.seed + len(info.rounds),
+                                         **({} if k_factor is None else {"k_factor": k_factor}),
                                          fit_tol=0.1 if params.centroid == "weighted" else 0.2,
                                          fit_floor_mm=0.5 * frame.step_mm)
         info.cluster_warnings.extend(str(w.message) for w in caught)
