@@ -40,10 +40,10 @@ magnitude larger.
 
 Departures from Hall (2019), to make the result robust and the work bounded
 ---------------------------------------------------------------------------
-* ``k`` at a plane is ``k_factor`` (default 2) times the largest number of *unassigned*
-  images in one view (the rule of Hall (2019), ``k_factor = 1``, applied to what is left), plus
-  the increment of the second loop; clusters of one particle split by the surplus centres
-  are merged again.
+* ``k`` at a plane is ``k_factor`` (default :data:`K_FACTOR`, 2) times the largest number
+  of *unassigned* images in one view (the rule of Hall (2019), ``k_factor = 1``, applied
+  to what is left), plus the increment of the second loop; clusters of one particle split
+  by the surplus centres are merged again.
 * A cluster larger than ``T`` may still be accepted by trimming at most
   ``trim_fraction`` of its farthest members, and an accepted cluster must be consistent
   with the images of one point (``fit_tol``): members far off the fitted line
@@ -83,7 +83,12 @@ from plenoptrack._shared import regions
 from plenoptrack.errors import PlenoptrackError
 from plenoptrack.locate import _cluster_kernels as kernels
 
-__all__ = ["ClusterResult", "cluster_particle_images", "project_to_plane", "size_thresholds"]
+__all__ = ["K_FACTOR", "ClusterResult", "cluster_particle_images", "project_to_plane",
+           "size_thresholds"]
+
+#: Default ``k_factor``: k-means centres per image of the fullest view (see
+#: :func:`cluster_particle_images`).
+K_FACTOR = 2.0
 
 
 @dataclass
@@ -157,7 +162,7 @@ def cluster_particle_images(
     trim_fraction: float = 0.2,
     fit_tol: float | None = 0.1,
     fit_floor_mm: float = 0.0,
-    k_factor: float = 2.0,
+    k_factor: float = K_FACTOR,
     warn_fraction: float = 0.1,
 ) -> ClusterResult:
     """Sort particle images into particles by shifted-plane k-means (Hall (2019) Table 13).
@@ -201,6 +206,9 @@ def cluster_particle_images(
         clusters of one particle are merged again (same-plane merge and fragment merge):
         with exactly ``k`` centres k-means often puts one centre on two particles and two
         on one, which leaves particles unfound (``benchmarks/bench_segment_cluster.py``).
+        The locator's last rounds use more (:data:`plenoptrack.locate.pipeline.
+        LEFTOVER_K_FACTOR`): among left-over images spread over the field a tight
+        cluster's cell otherwise takes in more of them than ``trim_fraction`` allows.
     fit_tol : float or None
         Consistency test of a cluster as the images of *one* point: ``s = k u + s0``,
         ``t = k v + t0`` (a common slope ``k = 1 - 1 / alpha_p``) is fitted; the cluster is

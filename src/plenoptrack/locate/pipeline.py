@@ -27,7 +27,7 @@ One raw frame -> a particles table, in the order of Hall (2019):
    step 3 once more on what is left, with more k-means centres (:data:`LEFTOVER_K_FACTOR`);
 5. the rejection rules (:mod:`plenoptrack.locate.filters`): inconsistent particles,
    virtual particles of merged images, particles measured twice, images touching another
-   particle's (and the particles that loses tested for consistency again);
+   particle's (the particles that lose images there are tested for consistency again);
 6. in-plane size and shape from a small calibrated refocused patch using only the views
    where the particle was found (:func:`plenoptrack.locate.shape.measure_shapes`).
 
@@ -64,7 +64,7 @@ from plenoptrack.errors import ParameterError
 from plenoptrack.lightfield import Views, decode, perspective_views
 from plenoptrack.lightfield.decode import WhiteField
 from plenoptrack.locate import filters
-from plenoptrack.locate.cluster import cluster_particle_images
+from plenoptrack.locate.cluster import K_FACTOR, cluster_particle_images
 from plenoptrack.locate.deblend import deblend_candidates, deblend_regions, region_units
 from plenoptrack.locate.params import LocateParams
 from plenoptrack.locate.pool import Owner, ParticlePool
@@ -86,13 +86,14 @@ __all__ = ["PARTICLE_COLUMNS", "ClusterRound", "LocateInfo", "LocateParams", "Lo
 #: ``k_factor`` of the clustering (:func:`~plenoptrack.locate.cluster.
 #: cluster_particle_images`) in the rounds that follow the rounds after deblending, once
 #: those have converged. What is left free then is mostly left-overs (fragments, merged
-#: images of located particles) spread over the field, and with the default factor (2)
-#: the k-means cell of a tight cluster of deblended discs takes in more of them than the
-#: trimming allows: spheres whose disc centres lay within a view pixel of the truth in
-#: 30-45 views were never clustered. ``benchmarks/bench_locate_scaling.py``: yield in the
-#: field 0.972 -> 0.976 on ``hex6600_n500_z13``, 0.980 -> 0.988 on ``rect6600_n500_z13``,
-#: sigma z unchanged. Using it in every round after the first also split the images of
-#: a pair on one line of sight into worse particles
+#: images of located particles) spread over the field, and with the default factor
+#: (:data:`~plenoptrack.locate.cluster.K_FACTOR`, 2) the k-means cell of a tight cluster
+#: of deblended discs takes in more of them than the trimming allows: spheres whose disc
+#: centres lay within a view pixel of the truth in 30-45 views were never clustered.
+#: ``benchmarks/bench_locate_scaling.py``: yield in the field 0.972 -> 0.976 on
+#: ``hex6600_n500_z13``, 0.980 -> 0.988 on ``rect6600_n500_z13``, sigma z unchanged.
+#: Using it in every round after the first also split the images of a pair on one line
+#: of sight into worse particles
 #: (``tests/test_locate.py::test_pair_on_one_line_of_sight_next_to_a_third``).
 LEFTOVER_K_FACTOR = 4.0
 
@@ -423,13 +424,14 @@ def _depth_limits(model: LightFieldModel, z_lim) -> tuple[float, float]:
 
 
 def _rounds(pool: ParticlePool, setup: _Setup, info: LocateInfo,
-            min_deblended: float = 0.0, k_factor: float | None = None) -> None:
+            min_deblended: float = 0.0, k_factor: float = K_FACTOR) -> None:
     """Steps 3a-3e of :func:`locate_views` until a round adds no particle that survives
     it (at most ``max_rounds``).
 
     ``min_deblended``: least fraction of a new particle's images that must be deblended
     disc centres (the rounds after deblending, :func:`~plenoptrack.locate.filters.
-    drop_fragments`); ``k_factor``: the clustering's (default: its own)."""
+    drop_fragments`); ``k_factor``: the clustering's k-means centres per image of the
+    fullest view."""
     params, frame = setup.params, setup.frame
     for _round in range(params.max_rounds):
         free = pool.free
@@ -443,7 +445,7 @@ def _rounds(pool: ParticlePool, setup: _Setup, info: LocateInfo,
                                          min_views=params.min_views,
                                          restrict_shape=params.restrict_shape,
                                          seed=params.seed + len(info.rounds),
-                                         **({} if k_factor is None else {"k_factor": k_factor}),
+                                         k_factor=k_factor,
                                          fit_tol=0.1 if params.centroid == "weighted" else 0.2,
                                          fit_floor_mm=0.5 * frame.step_mm)
         info.cluster_warnings.extend(str(w.message) for w in caught)
