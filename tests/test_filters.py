@@ -369,6 +369,42 @@ def test_an_image_the_triangulation_rejected_is_not_added_again():
     assert _pairs(find_missing_images(other, FRAME, rule)) == [(0, 4)]
 
 
+def test_additions_that_make_a_particle_inconsistent_are_taken_back():
+    # A holds 5 views; the free images of its other 4 views lie within its reach (0.05 mm)
+    # but 0.03 mm off its predictions in alternating directions: the images of no single
+    # point. Added, they leave it at 10 times the frame's median RMS; the pass takes them
+    # back (A as before, the images free and not offered to it again). With no limit
+    # (the default rule) they stay.
+    frame = replace(FRAME, model=ToyLightField())
+    offsets = [(0.03, 0.0), (-0.03, 0.0), (0.0, 0.03), (0.0, -0.03)]
+
+    def pool_():
+        pool = _pool(P((0.0, 0.0, 2.0), views=ALL[:5]), P((3.0, 0.0, 1.0)),
+                     P((6.0, 0.0, -1.0)), P((9.0, 0.0, 0.0)))
+        s8 = FRAME.model.project(np.repeat([(0.0, 0.0, 2.0)], N_VIEWS, axis=0), UV)
+        for v, (ds, dt) in zip(ALL[5:], offsets, strict=True):
+            _add_free(pool, v, (s8[v, 0] + ds, s8[v, 1] + dt))
+        return pool
+
+    for guarded in (True, False):
+        pool = pool_()
+        before = pool.members[0].copy()
+        free = pool.free.copy()
+        rule = AddRule(radius_mm=0.05, rms_factor=0.0,
+                       **({"inconsistent_factor": D.inconsistent_factor,
+                           "inconsistent_floor_mm": D.inconsistent_floor_px * FRAME.step_mm}
+                          if guarded else {}))
+        added = triangulate.attach_free(pool, frame, rule, min_views=3)
+        if guarded:
+            assert added == 0 and (pool.members[0] == before).all()
+            assert (pool.owner[free] == Owner.FREE).all()
+            assert {(0, int(i)) for i in free} <= pool.rejected
+            assert pool.tri.rms[0] == pytest.approx(1e-3)
+        else:
+            assert added == 4 and (pool.owner[free] == 0).all()
+            assert pool.tri.rms[0] > 10 * np.median(pool.tri.rms[1:])
+
+
 def test_particles_triangulated_again_by_the_release_are_tested_again(monkeypatch):
     # release_overlapped (the last rule) triangulates particles again without the images
     # it takes; where what is left is not one point's images (RMS 50 x the frame's median),

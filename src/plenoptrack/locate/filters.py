@@ -35,7 +35,12 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from plenoptrack.locate.pool import NO_IMAGE, Owner, ParticlePool
-from plenoptrack.locate.triangulate import FrameGeometry, predictions, triangulate
+from plenoptrack.locate.triangulate import (
+    FrameGeometry,
+    inconsistency_limit,
+    predictions,
+    triangulate,
+)
 
 __all__ = ["drop_duplicates", "drop_fragments", "drop_inconsistent", "drop_merged_ghosts",
            "drop_weak", "release_overlapped"]
@@ -142,12 +147,10 @@ def drop_inconsistent(pool: ParticlePool, frame: FrameGeometry, *, factor: float
     int
         The number dissolved.
     """
-    if pool.tri is None:
+    limit = inconsistency_limit(pool, factor=factor, floor_mm=floor_px * frame.step_mm)
+    if not np.isfinite(limit):
         return 0
     live = np.flatnonzero((pool.members >= 0).any(axis=1) & np.isfinite(pool.tri.rms))
-    if len(live) < 3:
-        return 0
-    limit = max(factor * float(np.median(pool.tri.rms[live])), floor_px * frame.step_mm)
     bad = live[pool.tri.rms[live] > limit]
     pool.dissolve(bad)
     return len(bad)

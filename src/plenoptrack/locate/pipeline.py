@@ -366,7 +366,10 @@ def locate_views(views: Views, model: LightFieldModel, *,
     setup = _Setup(params=params, frame=frame, alphas=alphas,
                    aperture_mm=params.focal_length_mm / params.f_number,
                    add=AddRule(radius_mm=params.add_radius_px * views.step_mm,
-                               rms_factor=params.add_rms_factor))
+                               rms_factor=params.add_rms_factor,
+                               inconsistent_factor=params.inconsistent_factor,
+                               inconsistent_floor_mm=params.inconsistent_floor_px
+                               * views.step_mm))
     _rounds(pool, setup, info)
     if params.deblend and len(pool.members):
         td = time.perf_counter()

@@ -75,6 +75,18 @@ class Triangulated:
     n_used: np.ndarray
     added: np.ndarray
 
+    def take(self, rows: np.ndarray) -> Triangulated:
+        """The rows ``rows`` (index or mask), copied."""
+        return Triangulated(self.xyz[rows].copy(), self.cov[rows].copy(),
+                            self.rms[rows].copy(), self.d_mm[rows].copy(),
+                            self.n_used[rows].copy(), self.added[rows].copy())
+
+    def put(self, rows: np.ndarray, other: Triangulated) -> None:
+        """Set rows ``rows`` to ``other`` (one row each)."""
+        self.xyz[rows], self.cov[rows], self.rms[rows] = other.xyz, other.cov, other.rms
+        self.d_mm[rows], self.n_used[rows], self.added[rows] = (other.d_mm, other.n_used,
+                                                                other.added)
+
     @classmethod
     def sized(cls, old: Triangulated | None, n: int) -> Triangulated:
         """``old`` itself when it has ``n`` rows or more; else a triangulation of ``n``

@@ -26,7 +26,7 @@ from plenoptrack.calibration import LightFieldModel
 from plenoptrack.locate.pool import NO_IMAGE, Owner, ParticlePool, Triangulated
 
 __all__ = ["AddRule", "Additions", "FrameGeometry", "attach_free", "confidence",
-           "find_missing_images", "predictions", "triangulate"]
+           "find_missing_images", "inconsistency_limit", "predictions", "triangulate"]
 
 #: Most passes of adding missing images and re-triangulating in :func:`attach_free`.
 MAX_ADD_PASSES = 5
@@ -141,6 +141,27 @@ class AddRule:
 
     radius_mm: float
     rms_factor: float
+    #: A particle that the additions of one pass leave inconsistent
+    #: (:func:`inconsistency_limit` with these: ``LocateParams.inconsistent_factor``,
+    #: ``inconsistent_floor_px`` in mm), where it was not before, gets them taken back
+    #: (:func:`attach_free`); the defaults take nothing back.
+    inconsistent_factor: float = np.inf
+    inconsistent_floor_mm: float = 0.0
+
+
+def inconsistency_limit(pool: ParticlePool, *, factor: float, floor_mm: float) -> float:
+    """Largest reprojection RMS of a particle whose images are those of one point, mm:
+    ``factor`` times the median RMS of the pool's live particles, and at least
+    ``floor_mm`` (inf with fewer than 3 live particles or ``factor`` inf).
+
+    The limit of :func:`plenoptrack.locate.filters.drop_inconsistent` and of the
+    additions of :func:`attach_free`."""
+    if pool.tri is None or not np.isfinite(factor):
+        return np.inf
+    live = np.flatnonzero((pool.members >= 0).any(axis=1) & np.isfinite(pool.tri.rms))
+    if len(live) < 3:
+        return np.inf
+    return max(factor * float(np.median(pool.tri.rms[live])), floor_mm)
 
 
 @dataclass(frozen=True)
@@ -263,13 +284,50 @@ def attach_free(pool: ParticlePool, frame: FrameGeometry, rule: AddRule, *,
     """Table 15 on the particles located so far: free images near their predicted
     positions in views they lack are added and the particles re-triangulated, repeated
     while images are added (at most :data:`MAX_ADD_PASSES` times). Updates ``pool``;
-    returns the number of images added."""
+    returns the number of images added.
+
+    A particle consistent before a pass (reprojection RMS within
+    :func:`inconsistency_limit` of ``rule``) that the pass's additions leave
+    inconsistent gets them taken back: its images and triangulation are restored, and
+    the images added to it go back to the pool, not to be offered to it again
+    (``pool.rejected``). A weakly seen particle predicts the views it lacks poorly; where
+    its neighbour's images lie there, they were added and carried it off its sphere
+    (``benchmarks/bench_locate_scaling.py``: 9-26 times its depth sigma), and the
+    rejection rules then dissolved it."""
     n_added = 0
     for _ in range(MAX_ADD_PASSES):
         add = find_missing_images(pool, frame, rule)
         if not len(add):
             break
+        rows = add.rows
+        limit = inconsistency_limit(pool, factor=rule.inconsistent_factor,
+                                    floor_mm=rule.inconsistent_floor_mm)
+        before = (pool.members[rows].copy(), pool.tri.take(rows)) if np.isfinite(limit) \
+            else None
         add.apply(pool)
-        n_added += len(add)
-        triangulate(pool, frame, add.rows, min_views=min_views)
+        triangulate(pool, frame, rows, min_views=min_views)
+        n = len(add)
+        if before is not None:
+            members, tri = before
+            bad = (pool.tri.rms[rows] > limit) & ~(tri.rms > limit)
+            if bad.any():
+                n -= _take_back(pool, add, rows[bad], members[bad], tri.take(bad))
+        n_added += n
     return n_added
+
+
+def _take_back(pool: ParticlePool, add: Additions, rows: np.ndarray, members: np.ndarray,
+               tri: Triangulated) -> int:
+    """Restore particles ``rows`` to ``members`` and ``tri`` (their state before
+    ``add``); the images added to them are freed and marked rejected for them. Returns
+    the number of additions taken back."""
+    sel = np.isin(add.particle, rows)
+    pool.rejected.update(zip(add.particle[sel].tolist(), add.image[sel].tolist(),
+                             strict=True))
+    now = pool.members[rows]
+    pool.owner[now[now >= 0]] = Owner.FREE
+    held = members >= 0
+    pool.members[rows] = members
+    pool.owner[members[held]] = np.repeat(rows, held.sum(axis=1))
+    pool.tri.put(rows, tri)
+    return int(sel.sum())
