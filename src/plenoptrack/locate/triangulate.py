@@ -302,8 +302,9 @@ def attach_free(pool: ParticlePool, frame: FrameGeometry, rule: AddRule, *,
         rows = add.rows
         limit = inconsistency_limit(pool, factor=rule.inconsistent_factor,
                                     floor_mm=rule.inconsistent_floor_mm)
-        before = (pool.members[rows].copy(), pool.tri.take(rows)) if np.isfinite(limit) \
-            else None
+        before = None
+        if np.isfinite(limit):  # the particles as they are, to restore
+            before = (pool.members[rows].copy(), pool.tri.take(rows))
         add.apply(pool)
         triangulate(pool, frame, rows, min_views=min_views)
         n = len(add)
