@@ -44,21 +44,23 @@ from __future__ import annotations
 import argparse
 import functools
 import gc
+import sys
 import tempfile
 import time
 from collections import defaultdict
-from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from plenoptrack.calibration import fit as F
 from plenoptrack.calibration.models.fitting import plane_fits
-from plenoptrack.camera import Camera
 from plenoptrack.io import read_image, write_tiff
 from plenoptrack.runtime import retain_freed_memory
-from plenoptrack.simulate import DotCard, White, ideal_grid, render, seed_camera, small_camera
+from plenoptrack.simulate import DotCard, White, ideal_grid, render
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _rigs import RigSpec  # noqa: E402
 
 TIMES: dict[str, float] = defaultdict(float)
 
@@ -123,37 +125,32 @@ for _stage, _attr, _ in STAGES:
 
 @dataclass(frozen=True)
 class Setup:
-    """One benchmark rig: camera, card pattern, pose and rendering (rendered once, cached)."""
+    """One benchmark rig (:class:`_rigs.RigSpec`: camera, pose, card depths, rays per
+    pixel) and its card pattern (rendered once, cached)."""
 
-    camera: Callable[[], Camera]
+    rig: RigSpec
     spacing_mm: float  # dot spacing
     dot_mm: float  # dot diameter
-    rays: int  # rays per pixel
-    k1: float = 0.05  # radial distortion
-    tilt_deg: tuple[float, float] = (3.0, -2.0)
-    cards_mm: tuple[float, float] = (-10.0, 10.0)  # first and last card's depth
-    rotation_deg: float = 0.0  # MLA rotation
 
-    def describe(self, cam: Camera) -> str:
-        mla = cam.microlens_array
-        return (f"{cam.sensor.width_px} x {cam.sensor.height_px} px, {mla.layout} MLA turned "
-                f"{self.rotation_deg:g} deg, M {cam.main_lens.magnification:g}, k1 "
-                f"{self.k1:g}, tilt ({self.tilt_deg[0]:g}, {self.tilt_deg[1]:g}) deg, cards z "
-                f"{self.cards_mm[0]:g} .. {self.cards_mm[1]:g} mm (spacing "
-                f"{self.spacing_mm} mm, dots {self.dot_mm} mm, {self.rays} rays per pixel)")
+    def describe(self) -> str:
+        r = self.rig
+        return (f"{r.optics()}, {r.planes} cards z "
+                f"{r.cards_mm[0]:g} .. {r.cards_mm[1]:g} mm (spacing {self.spacing_mm} mm, "
+                f"dots {self.dot_mm} mm, {r.rays} rays per pixel)")
 
 
+_OLD = (-10.0, 10.0)  # the cards' depths of the first three sizes
 SIZES = {
-    "small": Setup(lambda: small_camera(), 0.8, 0.4, 16),
-    "full": Setup(lambda: seed_camera(), 2.0, 1.0, 4),
+    "small": Setup(RigSpec("1600", cards_mm=_OLD), 0.8, 0.4),
+    "full": Setup(RigSpec("6600", cards_mm=_OLD), 2.0, 1.0),
     # the card that fills the sensor as users make them (the default of
     # plenoptrack.evaluate.simulated_calibration): ~6x the dots of "full"
-    "full-dense": Setup(lambda: seed_camera(), 0.8, 0.4, 4),
+    "full-dense": Setup(RigSpec("6600", cards_mm=_OLD), 0.8, 0.4),
     # the same cards on a second rig (bench_locate_scaling.py's rect6600): rectangular MLA
     # turned 0.8 deg, M -0.4, other distortion and tilt, cards over the whole -13 .. 13 mm
-    "full-dense-rect": Setup(lambda: seed_camera(magnification=-0.4, layout="rectangular"),
-                             0.8, 0.4, 4, k1=-0.03, tilt_deg=(2.0, 1.5),
-                             cards_mm=(-13.0, 13.0), rotation_deg=0.8),
+    "full-dense-rect": Setup(RigSpec("6600", layout="rectangular", magnification=-0.4,
+                                     rotation_deg=0.8, k1=-0.03, tilt_deg=(2.0, 1.5)),
+                             0.8, 0.4),
 }
 #: Targets per size: total seconds per method, and peak resident memory, GB (1e9 bytes;
 #: only where the issue sets one: issue 16 item 4, 11 full-size cards filling the sensor).
@@ -161,31 +158,25 @@ LIMITS_S = {"small": 30.0, "full": 180.0, "full-dense": 120.0, "full-dense-rect"
 LIMITS_GB = {"full-dense": 3.0, "full-dense-rect": 3.0}
 
 
-def _camera(size: str) -> Camera:
-    st = SIZES[size]
-    cam = st.camera()
-    return replace(cam, main_lens=replace(cam.main_lens, distortion_k1=st.k1),
-                   microlens_array=replace(cam.microlens_array, rotation_deg=st.rotation_deg))
-
-
-def render_series(size: str, folder: Path, n_planes: int = 11):
+def render_series(size: str, folder: Path):
     """Render (once) the white image and the card series; return targets, white, camera."""
-    cam = _camera(size)
     st = SIZES[size]
+    rig = st.rig
+    cam = rig.camera()
     folder.mkdir(parents=True, exist_ok=True)
     wp = folder / "white.tif"
     if not wp.exists():
         t = time.perf_counter()
-        img = render(cam, White(), noise=False, rays_per_pixel=st.rays).image
+        img = render(cam, White(), noise=False, rays_per_pixel=rig.rays).image
         write_tiff(wp, np.rint(img).astype(np.uint16))
         print(f"  rendered white in {time.perf_counter() - t:.1f} s", flush=True)
     targets = []
-    for k, z in enumerate(np.linspace(*st.cards_mm, n_planes)):
+    for k, z in enumerate(np.linspace(*rig.cards_mm, rig.planes)):
         p = folder / f"card_z{z:+06.2f}mm.tif"
         if not p.exists():
             t = time.perf_counter()
             r = render(cam, DotCard(float(z), st.spacing_mm, st.dot_mm), noise=True,
-                       rays_per_pixel=st.rays, tilt_deg=st.tilt_deg, seed=k)
+                       rays_per_pixel=rig.rays, tilt_deg=rig.tilt_deg, seed=k)
             write_tiff(p, np.rint(r.image).astype(np.uint16))
             print(f"  rendered {p.name} in {time.perf_counter() - t:.1f} s", flush=True)
         targets.append(F.TargetImage(p, float(z)))
@@ -248,7 +239,7 @@ def bench(size: str, folder: Path, methods: list[str]) -> dict[str, float]:
             x, y, z = (s[f"heldout_rms_{a}_mm"] for a in "xyz")
             print(f"   leave-one-plane-out RMS: x {x:.4f} y {y:.4f} z {z:.4f} mm = "
                   f"x {x / res.dx_mm:.3f} y {y / res.dx_mm:.3f} dx, z {z / res.dz_mm:.3f} dz")
-        records.append({"size": size, "rig": SIZES[size].describe(cam), "width_px": w,
+        records.append({"size": size, "rig": SIZES[size].describe(), "width_px": w,
                         "height_px": h, "images": len(targets),
                         "dz_mm": res.dz_mm, "dx_mm": res.dx_mm, "method": method,
                         "order": order, "order_scores": scores, "total_s": total,
@@ -297,9 +288,6 @@ def _met(rec: dict) -> bool:
 
 def _save(records: list[dict], size: str, methods: list[str], limits: dict) -> None:
     """Save the printed figures as ``benchmarks/results/calibration[_SIZE][_METHODS].json``."""
-    import sys
-
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
     from _results import rnd, save, sig, table, variant
 
     speed, stages, acc = [], [], []

@@ -77,6 +77,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).parent))
 
+from _rigs import RigSpec  # noqa: E402
 from bench_locate_speed import CACHE, STAGES, _rig  # noqa: E402
 
 from plenoptrack.evaluate import clean_views, score_particles, visible_views  # noqa: E402
@@ -86,49 +87,7 @@ from plenoptrack.lightfield.decode import decode, decode_white  # noqa: E402
 from plenoptrack.locate import LocateParams, locate_views  # noqa: E402
 from plenoptrack.runtime import retain_freed_memory  # noqa: E402
 
-TILT = (3.0, -2.0)
-MAG = -0.5
 SCALING = CACHE / "scaling"
-
-
-@dataclass(frozen=True)
-class RigSpec:
-    """A benchmark rig: camera, pose, dot cards and rendering (made once, cached)."""
-
-    size: str  # "1600" (1600 x 1064 px) or "6600" (6600 x 4400 px)
-    layout: str = "hexagonal"
-    magnification: float = MAG
-    rotation_deg: float = 0.0
-    k1: float = 0.05
-    tilt_deg: tuple[float, float] = TILT
-    cards_mm: tuple[float, float] = (-13.0, 13.0)
-    planes: int = 11
-
-    @property
-    def large(self) -> bool:
-        return self.size == "6600"
-
-    @property
-    def rays(self) -> int:
-        return 4 if self.large else 16
-
-    def camera(self):
-        from dataclasses import replace
-
-        from plenoptrack.simulate import seed_camera, small_camera
-
-        cam = (seed_camera(magnification=self.magnification, layout=self.layout)
-               if self.large else small_camera(layout=self.layout,
-                                               magnification=self.magnification))
-        return replace(cam, main_lens=replace(cam.main_lens, distortion_k1=self.k1),
-                       microlens_array=replace(cam.microlens_array,
-                                               rotation_deg=self.rotation_deg))
-
-    def describe(self) -> str:
-        return (f"{'6600 x 4400' if self.large else '1600 x 1064'} px, {self.layout} MLA "
-                f"turned {self.rotation_deg:g} deg, M {self.magnification:g}, k1 {self.k1:g}, "
-                f"tilt ({self.tilt_deg[0]:g}, {self.tilt_deg[1]:g}) deg, DLFC on "
-                f"{self.planes} cards over z = {self.cards_mm[0]:g} .. {self.cards_mm[1]:g} mm")
 
 
 #: The rigs. ``rig1600`` / ``rig6600`` are bench_locate.py's (cards over -10 .. 10 mm: the

@@ -34,7 +34,7 @@ import warnings
 import numpy as np
 from scipy.spatial import cKDTree
 
-from plenoptrack.locate.pool import NO_IMAGE, Owner, ParticlePool
+from plenoptrack.locate.pool import ParticlePool
 from plenoptrack.locate.triangulate import (
     FrameGeometry,
     inconsistency_limit,
@@ -370,12 +370,9 @@ def release_overlapped(pool: ParticlePool, frame: FrameGeometry, *, magnificatio
     rows = np.flatnonzero(release.any(axis=1) & ((held & ~release).sum(axis=1) >= min_views))
     if not len(rows):
         return 0
-    li, vi = np.nonzero(release[rows])
-    img = m[rows[li], vi]
-    pool.owner[img] = Owner.RETIRED
-    pool.members[live[rows[li]], vi] = NO_IMAGE
-    triangulate(pool, frame, live[rows], min_views=min_views)
-    return len(rows)
+    touched = pool.retire(m[rows][release[rows]])
+    triangulate(pool, frame, touched, min_views=min_views)
+    return len(touched)
 
 
 def _live_predictions(pool: ParticlePool, frame: FrameGeometry, magnification: float):

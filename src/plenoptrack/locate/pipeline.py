@@ -513,9 +513,12 @@ def _deblend(pool: ParticlePool, seg: Segmentation, views: Views, setup: _Setup,
 def _reject(pool: ParticlePool, setup: _Setup, info: LocateInfo) -> None:
     """Step 5: the rejection rules, in order."""
     params, frame = setup.params, setup.frame
-    info.n_inconsistent_removed = filters.drop_inconsistent(
-        pool, frame, factor=params.inconsistent_factor,
-        floor_px=params.inconsistent_floor_px)
+
+    def drop_inconsistent() -> int:
+        return filters.drop_inconsistent(pool, frame, factor=params.inconsistent_factor,
+                                         floor_px=params.inconsistent_floor_px)
+
+    info.n_inconsistent_removed = drop_inconsistent()
     # virtual particles of merged images first: a duplicate pair may be one of them and
     # the particle it hides
     info.n_merged_ghosts_removed = filters.drop_merged_ghosts(
@@ -530,9 +533,7 @@ def _reject(pool: ParticlePool, setup: _Setup, info: LocateInfo) -> None:
     info.n_overlap_released = filters.release_overlapped(
         pool, frame, magnification=params.magnification, min_views=params.min_views)
     if info.n_overlap_released:  # the particles triangulated again are tested again
-        info.n_inconsistent_removed += filters.drop_inconsistent(
-            pool, frame, factor=params.inconsistent_factor,
-            floor_px=params.inconsistent_floor_px)
+        info.n_inconsistent_removed += drop_inconsistent()
 
 
 def _tables(pool: ParticlePool, keep: np.ndarray, frame: FrameGeometry, views: Views,

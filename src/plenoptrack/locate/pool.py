@@ -96,9 +96,7 @@ class Triangulated:
         tri = cls(np.full((n, 3), np.nan), np.full((n, 3, 3), np.nan), np.full(n, np.nan),
                   np.full(n, np.nan), np.zeros(n, np.int64), np.zeros(n, np.int64))
         if old is not None:
-            k = len(old.xyz)
-            tri.xyz[:k], tri.cov[:k], tri.rms[:k] = old.xyz, old.cov, old.rms
-            tri.d_mm[:k], tri.n_used[:k], tri.added[:k] = old.d_mm, old.n_used, old.added
+            tri.put(np.arange(len(old.xyz)), old)
         return tri
 
 
@@ -132,9 +130,11 @@ class ParticlePool:
         projected into every view, and the projections ``(P, n_views, 2)``, mm (kept
         between the calls of Table 15; :func:`plenoptrack.locate.triangulate.predictions`).
     rejected : set of (int, int)
-        ``(particle row, image)`` pairs the triangulation's rejection of discrepant views
-        took apart (Table 14): Table 15 does not give that image to that particle again
-        (it would be dropped again, and the adding passes went round in that loop).
+        ``(particle row, image)`` pairs that Table 15 does not join again: the
+        triangulation's rejection of discrepant views took them apart (Table 14; added
+        back, the image would be dropped again, and the adding passes went round in that
+        loop), or the adding took them back for leaving the particle inconsistent
+        (:func:`plenoptrack.locate.triangulate.attach_free`).
     """
 
     images: pd.DataFrame
