@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -152,3 +153,34 @@ def test_exit_now_flushes_and_skips_teardown(tmp_path):
                        timeout=300)
     assert r.returncode == 3
     assert r.stdout == "partial line" and r.stderr == "to stderr"
+
+
+def test_byte_compile_writes_pyc_files_that_imports_read_under_dont_write(tmp_path):
+    """``precompile`` writes the ``.pyc`` files Python may not write itself
+    (``PYTHONDONTWRITEBYTECODE``); a later process with that setting imports from them
+    instead of compiling the source (the source's timestamp is in the ``.pyc``)."""
+    import importlib.util
+    import os
+    import subprocess
+
+    from plenoptrack._precompile import byte_compile
+
+    pkg = tmp_path / "pkg_bc"
+    (pkg / "sub").mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "sub" / "__init__.py").write_text("")
+    (pkg / "sub" / "mod.py").write_text("VALUE = 41 + 1\n")
+    pyc = Path(importlib.util.cache_from_source(str(pkg / "sub" / "mod.py")))
+    env = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1", "PYTHONPATH": str(tmp_path)}
+    code = ("import importlib.util, sys; import pkg_bc.sub.mod as m; "
+            "print(m.VALUE, type(m.__spec__.loader).__name__, m.__cached__)")
+    subprocess.run([sys.executable, "-c", code], env=env, check=True, capture_output=True)
+    assert not pyc.exists()  # the setting holds: Python wrote nothing
+    assert byte_compile(pkg) is True
+    assert pyc.exists()
+    stamp = pyc.stat().st_mtime_ns
+    out = subprocess.run([sys.executable, "-v", "-c", code], env=env, check=True,
+                         capture_output=True, text=True)
+    assert out.stdout.split()[0] == "42"
+    assert f"matches {pkg / 'sub' / 'mod.py'}" in out.stderr  # read from the .pyc
+    assert byte_compile(pkg) is True and pyc.stat().st_mtime_ns == stamp  # current: kept

@@ -12,6 +12,13 @@ instead of compiling. It compiles without running anything (``Dispatcher.compile
 the signature), so it needs no data. Kernels whose cache is already valid are only
 loaded (~10 ms each).
 
+It also byte-compiles the package's Python sources (:func:`byte_compile`). Python writes
+the ``.pyc`` files itself on first import, except where it may not: with
+``PYTHONDONTWRITEBYTECODE`` set (seen on managed machines and in containers) or a
+read-only install, an editable install recompiles ~85 modules from source in every
+process, 0.2-0.3 s of each ``locate`` call on a 2-core machine. Python reads ``.pyc``
+files written ahead whatever that setting says.
+
 The compilation is spread over ``jobs`` worker processes, one module at a time (numba
 compiles one function at a time per process); the workers write the same cache the
 package reads later. A kernel only called from other kernels (:data:`CALLEES`) is
@@ -29,15 +36,17 @@ after :func:`precompile`.
 
 from __future__ import annotations
 
+import compileall
 import importlib
 import os
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
-__all__ = ["CALLEES", "KERNELS", "UNLISTED", "PrecompileReport", "precompile",
-           "recorded_signatures"]
+__all__ = ["CALLEES", "KERNELS", "UNLISTED", "PrecompileReport", "byte_compile",
+           "precompile", "recorded_signatures"]
 
 #: Kernels called only from other kernels, ``"module:function"``.
 CALLEES: frozenset[str] = frozenset({
@@ -231,6 +240,9 @@ class PrecompileReport:
         ``NUMBA_CACHE_DIR`` when set (else the caches are next to the sources).
     jobs : int
         Worker processes used.
+    bytecode : bool or None
+        Whether every source of the package has a current ``.pyc`` file
+        (:func:`byte_compile`); None when not asked for.
     """
 
     seconds: float = 0.0
@@ -240,12 +252,15 @@ class PrecompileReport:
     kernel_seconds: dict[str, float] = field(default_factory=dict)
     cache_dir: str | None = None
     jobs: int = 1
+    bytecode: bool | None = None
 
     def summary(self) -> str:
         """One line: counts and time."""
         s = (f"kernel signatures: {len(self.compiled)} compiled, {len(self.loaded)} loaded "
              f"from the cache, in {self.seconds:.1f} s ({self.jobs} process"
              f"{'es' if self.jobs > 1 else ''})")
+        if self.bytecode is False:
+            s += "; the package's .pyc files could not all be written (read-only install?)"
         if self.failed:
             s += f"; {len(self.failed)} failed: " + ", ".join(n for n, _ in self.failed)
         return s
@@ -274,6 +289,25 @@ def _compile_module(names: list[str]) -> PrecompileReport:
     return rep
 
 
+def byte_compile(package: str | os.PathLike[str] | None = None) -> bool:
+    """Write the ``.pyc`` file of every Python source of the package (where missing or
+    stale), as ``python -m compileall`` does.
+
+    Parameters
+    ----------
+    package : path, optional
+        The folder to byte-compile (default: the installed ``plenoptrack`` package).
+
+    Returns
+    -------
+    bool
+        True when every source has a current ``.pyc`` afterwards; False when some could
+        not be written (a read-only install: imports then compile from source, as before).
+    """
+    folder = Path(__file__).resolve().parent if package is None else Path(package)
+    return bool(compileall.compile_dir(folder, quiet=2, workers=1))
+
+
 def _groups(names: Iterable[str]) -> list[list[str]]:
     """The kernels grouped by module, the modules with the most kernels first."""
     by_mod: dict[str, list[str]] = {}
@@ -293,7 +327,8 @@ def precompile(*, jobs: int | None = None, modules: Iterable[str] | None = None,
         Worker processes compiling modules side by side (default: the number of CPUs,
         at most 4; 1 compiles in this process).
     modules : iterable of str, optional
-        Only the kernels of these modules (e.g. ``["plenoptrack.locate._segment_kernels"]``).
+        Only the kernels of these modules (e.g. ``["plenoptrack.locate._segment_kernels"]``);
+        without it the package's sources are byte-compiled too (:func:`byte_compile`).
     progress : callable, optional
         Called with a line per finished module.
 
@@ -311,6 +346,8 @@ def precompile(*, jobs: int | None = None, modules: Iterable[str] | None = None,
         jobs = min(os.cpu_count() or 1, 4)
     jobs = max(1, min(int(jobs), len(groups) or 1))
     rep = PrecompileReport(cache_dir=os.environ.get("NUMBA_CACHE_DIR") or None, jobs=jobs)
+    if modules is None:
+        rep.bytecode = byte_compile()
 
     def merge(part: PrecompileReport, group: list[str]) -> None:
         rep.compiled += part.compiled

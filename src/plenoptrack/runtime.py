@@ -84,7 +84,9 @@ def precompile(*, jobs: int | None = None, modules: Iterable[str] | None = None,
     (~0.3 s in all) instead of compiling them (40-140 s for ``locate`` alone). Kernels
     already in a valid cache are only loaded; the cache is the one the package uses
     (``__pycache__`` next to the sources, or ``NUMBA_CACHE_DIR``). Run it after installing
-    or upgrading plenoptrack or numba (the cache is per numba version and CPU).
+    or upgrading plenoptrack or numba (the cache is per numba version and CPU). Called
+    without ``modules`` it also writes the ``.pyc`` files of the package's sources, which
+    Python does not write itself where ``PYTHONDONTWRITEBYTECODE`` is set.
 
     Parameters
     ----------
