@@ -66,8 +66,9 @@ from plenoptrack.simulate import (
 CACHE = Path(os.environ.get("PLENOPTRACK_BENCH_CACHE", "/tmp/plenoptrack_bench_locate"))
 TILT = (3.0, -2.0)
 MAG = -0.5  # nominal magnification of the benchmark rigs
+#: The stage times of :class:`~plenoptrack.locate.LocateInfo` the locate benchmarks print.
 STAGES = ("t_segment_s", "t_cluster_s", "t_triangulate_s", "t_add_s", "t_deblend_s",
-          "t_shape_s")
+          "t_pairs_s", "t_shape_s")
 
 
 def field_mm(cam: Camera) -> tuple[float, float]:

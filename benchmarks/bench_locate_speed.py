@@ -43,6 +43,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from bench_locate import STAGES  # noqa: F401 - the stage list, shared
 
 from plenoptrack.calibration.file import CalibrationFile
 from plenoptrack.io import read_image, write_tiff
@@ -53,7 +54,6 @@ from plenoptrack.mla.grid import MicrolensGrid
 from plenoptrack.runtime import retain_freed_memory
 
 CACHE = Path(os.environ.get("PLENOPTRACK_BENCH_CACHE", "/tmp/plenoptrack_bench_locate"))
-STAGES = ("t_segment_s", "t_cluster_s", "t_triangulate_s", "t_add_s", "t_deblend_s", "t_shape_s")
 
 
 def _rig(name: str):

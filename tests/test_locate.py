@@ -231,6 +231,42 @@ def test_pair_on_one_line_of_sight_next_to_a_third(rig, resolution):
     assert np.abs(s.errors["dz_mm"]).max() <= 0.25 * resolution.dz_mm, s.errors
 
 
+def test_pair_merged_in_every_view_is_split_into_its_two_spheres(rig, resolution, monkeypatch):
+    """Two spheres 4.9 mm apart in depth and 0.66 mm across (a pair of the hexagonal 29 MP
+    benchmark frame) overlap in every view, and no view's region splits under the
+    per-view deblending rule: the centroids of the merged regions triangulate like one
+    point at an intermediate depth (0.85 dz off, with an ordinary RMS). Fitted with two
+    discs in every view and assigned to two points across the views
+    (:mod:`plenoptrack.locate.pairs`), the particle gives way to the two, each within
+    0.1 dz. Lone spheres, small and large, near and far, are not split."""
+    import plenoptrack.locate.pipeline as pipeline
+
+    def run(rows):
+        truth = pd.DataFrame(rows, columns=["x_mm", "y_mm", "z_mm", "diameter_mm"])
+        img = rig.render(SphereField(truth), rays_per_pixel=16, seed=13).image
+        views = perspective_views(decode(img, rig.grid, white=rig.white))
+        clean = clean_views(truth, rig.calibration.model, views.uv_mm,
+                            magnification=rig.camera.main_lens.magnification)
+        res = locate(img, rig.grid, rig.calibration, background=rig.white)
+        return res, score_particles(res.particles, truth), clean, views.n_views
+
+    pair = [(-1.0, 0.5, -5.78, 1.14), (-0.604, 1.028, -0.89, 1.12)]
+    res, s, clean, _ = run(pair)
+    assert (clean == 0).all(), clean
+    assert res.info.n_pairs_split == 1
+    assert s.n_matched == 2 and s.ghosts == 0, (res.particles, s.errors)
+    assert np.abs(s.errors["dz_mm"]).max() <= 0.1 * resolution.dz_mm, s.errors
+    lone = [(-2.5, -1.5, 6.0, 1.2), (2.0, 1.5, -6.0, 0.5), (0.0, 0.0, 0.5, 0.9)]
+    res, s, clean, n_views = run(lone)
+    assert (clean == n_views).all() and res.info.n_pairs_split == 0
+    assert s.n_matched == 3 and s.ghosts == 0, (res.particles, s.errors)
+    # without the step, the deeper sphere of the pair is reported where the mixture
+    # triangulates
+    monkeypatch.setattr(pipeline, "split_pairs", lambda *a, **k: np.zeros(0, np.int64))
+    res, s, _, _ = run(pair)
+    assert np.abs(s.errors["dz_mm"]).max() > 0.5 * resolution.dz_mm, s.errors
+
+
 # --------------------------------------------------------------------------- empty scene
 
 

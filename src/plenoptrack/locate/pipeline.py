@@ -25,6 +25,8 @@ One raw frame -> a particles table, in the order of Hall (2019):
 
 4. (``deblend``) merged regions re-measured as unions of discs, and step 3 again; then
    step 3 once more on what is left, with more k-means centres (:data:`LEFTOVER_K_FACTOR`);
+   particles that are two spheres merged in every view are replaced by the two
+   (:mod:`plenoptrack.locate.pairs`);
 5. the rejection rules (:mod:`plenoptrack.locate.filters`): inconsistent particles,
    virtual particles of merged images, particles measured twice, images touching another
    particle's (the particles that lose images there are tested for consistency again);
@@ -65,7 +67,13 @@ from plenoptrack.lightfield import Views, decode, perspective_views
 from plenoptrack.lightfield.decode import WhiteField
 from plenoptrack.locate import filters
 from plenoptrack.locate.cluster import K_FACTOR, cluster_particle_images
-from plenoptrack.locate.deblend import deblend_candidates, deblend_regions, region_units
+from plenoptrack.locate.deblend import (
+    RegionUnits,
+    deblend_candidates,
+    deblend_regions,
+    region_units,
+)
+from plenoptrack.locate.pairs import split_pairs
 from plenoptrack.locate.params import LocateParams
 from plenoptrack.locate.pool import Owner, ParticlePool
 from plenoptrack.locate.segment import Segmentation, segment_views
@@ -75,6 +83,7 @@ from plenoptrack.locate.triangulate import (
     FrameGeometry,
     attach_free,
     confidence,
+    inconsistency_limit,
     triangulate,
 )
 from plenoptrack.mla.grid import MicrolensGrid
@@ -151,6 +160,9 @@ class LocateInfo:
         Regions re-measured as unions of discs.
     n_deblended_images : int
         Disc centres these gave.
+    n_pairs_split : int
+        Particles that were two spheres merged in every view, replaced by the two
+        (:mod:`plenoptrack.locate.pairs`).
     n_inconsistent_removed, n_merged_ghosts_removed, n_duplicates_removed : int
         Particles dissolved by :func:`~plenoptrack.locate.filters.drop_inconsistent`,
         :func:`~plenoptrack.locate.filters.drop_merged_ghosts` and
@@ -170,6 +182,8 @@ class LocateInfo:
         Time of deblending (re-measuring the merged regions and offering their discs to
         the particles located, not the rounds after; and of it, fitting the discs),
         in-plane shape, and all of :func:`locate_views`, s.
+    t_pairs_s : float
+        Time of the splitting of pairs (:mod:`plenoptrack.locate.pairs`), s.
     """
 
     focal_length_mm: float = math.nan
@@ -181,6 +195,7 @@ class LocateInfo:
     n_images_added: int = 0
     n_deblend_candidates: int = 0
     n_deblended_images: int = 0
+    n_pairs_split: int = 0
     n_inconsistent_removed: int = 0
     n_merged_ghosts_removed: int = 0
     n_duplicates_removed: int = 0
@@ -194,6 +209,7 @@ class LocateInfo:
     t_add_s: float = 0.0
     t_deblend_s: float = 0.0
     t_deblend_fit_s: float = 0.0
+    t_pairs_s: float = 0.0
     t_shape_s: float = 0.0
     t_total_s: float = 0.0
 
@@ -373,7 +389,8 @@ def locate_views(views: Views, model: LightFieldModel, *,
     _rounds(pool, setup, info)
     if params.deblend and len(pool.members):
         td = time.perf_counter()
-        n_new = _deblend(pool, seg, views, setup, info)
+        units = region_units(seg)
+        n_new = _deblend(pool, seg, units, views, setup, info)
         info.n_deblended_images = n_new
         info.t_deblend_s = time.perf_counter() - td
         if n_new:
@@ -381,6 +398,9 @@ def locate_views(views: Views, model: LightFieldModel, *,
             # what the rounds leave is clustered again with more centres
             _rounds(pool, setup, info, min_deblended=params.min_deblended_fraction,
                     k_factor=LEFTOVER_K_FACTOR)
+        tp = time.perf_counter()
+        info.n_pairs_split = _split_pairs(pool, seg, units, views, setup, info)
+        info.t_pairs_s = time.perf_counter() - tp
     _reject(pool, setup, info)
     keep = (np.flatnonzero((pool.members >= 0).any(axis=1)) if len(pool.members)
             else np.zeros(0, int))
@@ -480,8 +500,8 @@ def _rounds(pool: ParticlePool, setup: _Setup, info: LocateInfo,
             break
 
 
-def _deblend(pool: ParticlePool, seg: Segmentation, views: Views, setup: _Setup,
-             info: LocateInfo) -> int:
+def _deblend(pool: ParticlePool, seg: Segmentation, units: RegionUnits, views: Views,
+             setup: _Setup, info: LocateInfo) -> int:
     """Step 4: re-measure the regions that are not disc-like as unions of discs
     (:mod:`plenoptrack.locate.deblend`). The images of regions that split are retired
     (taken from their particles, which are re-triangulated); the pieces join the pool
@@ -490,7 +510,6 @@ def _deblend(pool: ParticlePool, seg: Segmentation, views: Views, setup: _Setup,
     params, frame = setup.params, setup.frame
     r_hi_px = params.radii_mm[1] / seg.mm_per_px
     t0 = time.perf_counter()
-    units = region_units(seg)
     cand = deblend_candidates(seg, max_area_px=3 * np.pi * r_hi_px ** 2, units=units)
     new = deblend_regions(seg, views, cand, radii_mm=params.radii_mm, units=units)
     info.t_deblend_fit_s = time.perf_counter() - t0
@@ -508,6 +527,24 @@ def _deblend(pool: ParticlePool, seg: Segmentation, views: Views, setup: _Setup,
     filters.drop_weak(pool, frame, min_views=params.min_views,
                       depth_margin=params.depth_margin)
     return len(new)
+
+
+def _split_pairs(pool: ParticlePool, seg: Segmentation, units: RegionUnits, views: Views,
+                 setup: _Setup, info: LocateInfo) -> int:
+    """Step 4b: particles that are two spheres merged in every view are replaced by the
+    two (:mod:`plenoptrack.locate.pairs`); the images of the views where they did not
+    split are offered to both (Table 15). Returns the number of particles split."""
+    params, frame = setup.params, setup.frame
+    limit = inconsistency_limit(pool, factor=params.inconsistent_factor,
+                                floor_mm=params.inconsistent_floor_px * frame.step_mm)
+    rows = split_pairs(pool, seg, views, frame, units=units, radii_mm=params.radii_mm,
+                       min_views=params.min_views, limit_mm=limit)
+    if not len(rows):
+        return 0
+    info.n_images_added += attach_free(pool, frame, setup.add, min_views=params.min_views)
+    filters.drop_weak(pool, frame, min_views=params.min_views,
+                      depth_margin=params.depth_margin)
+    return len(rows) // 2
 
 
 def _reject(pool: ParticlePool, setup: _Setup, info: LocateInfo) -> None:

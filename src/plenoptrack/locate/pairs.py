@@ -1,0 +1,264 @@
+"""Particles that are two: pairs of spheres whose images overlap in every view.
+
+Two spheres close to one line of sight (a few tenths of a millimetre apart across it and
+millimetres apart along it) give overlapping images in every view. Each view's region
+is then the union of two discs, its centroid lies between their centres, and the
+centroids of all views triangulate like one point at an intermediate depth -- with an
+ordinary reprojection RMS, since the union's centroid moves almost linearly with the
+aperture point. Neither sphere is located where it is (1-3 mm off in depth on the
+hexagonal 29 MP benchmark rig, ``benchmarks/bench_locate_scaling.py``), and the
+per-view deblending (:mod:`plenoptrack.locate.deblend`) does not split such regions: in
+one view the second disc lowers the residual by too little to be told from noise.
+
+Seen through all views together the evidence is clear. :func:`split_pairs` fits every
+not disc-like image of a particle with two discs under a lenient rule (``gain`` 0.95,
+``noise_factor`` 2: :data:`PAIR_GAIN`, :data:`PAIR_NOISE_FACTOR`); a single sphere's
+images give two plausible discs in 0-7 of ~55 views, a pair's in 13-32. Where at least
+``min_views`` views split, the two disc centres of each view are assigned to two points
+in space by alternating (a two-means in object space): project both points into every
+view, give each the nearer disc, triangulate both (Hall (2019) Table 14, with its
+rejection of discrepant views), from a few initial depth separations
+(:data:`PAIR_STARTS`). The particle is replaced by the two when both are seen in at
+least ``min_views`` views, both are consistent (reprojection RMS within the frame's
+limit, :func:`plenoptrack.locate.triangulate.inconsistency_limit`) and their images are
+apart (median distance of the projections at least :data:`PAIR_MIN_SEPARATION_PX` view
+px; a single image cut in two gives coinciding points). The merged regions the discs
+came from are retired; the particle's other images are free again, for the adding of
+missing images (Table 15) to give them to whichever of the two they fit.
+
+References
+----------
+.. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
+   from refocused and perspective shifted plenoptic images, PhD dissertation, Auburn
+   University, 2019.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from plenoptrack._shared.regions import eccentricity as moments_eccentricity
+from plenoptrack._shared.regions import principal_moments
+from plenoptrack.locate.deblend import RegionUnits, deblend_regions
+from plenoptrack.locate.pool import NO_IMAGE, ParticlePool, Triangulated
+from plenoptrack.locate.segment import Segmentation
+from plenoptrack.locate.triangulate import FrameGeometry, triangulate
+
+__all__ = ["PAIR_FIRST_SPLITS", "PAIR_FIRST_VIEWS", "PAIR_GAIN", "PAIR_MIN_ECCENTRICITY",
+           "PAIR_MIN_POLAR", "PAIR_MIN_SEPARATION_PX", "PAIR_NOISE_FACTOR", "PAIR_STARTS",
+           "split_pairs"]
+
+#: The images fitted: a normalised polar moment of inertia of at least this (1 for a
+#: disc) ...
+PAIR_MIN_POLAR = 1.015
+#: ... and an eccentricity of at least this. On the hexagonal 29 MP benchmark frame 95 %
+#: of the regions the lenient two-disc fit splits pass both, a quarter of all images do.
+PAIR_MIN_ECCENTRICITY = 0.4
+#: Two discs replace one when they lower its residual sum of squares below this fraction
+#: of it ...
+PAIR_GAIN = 0.95
+#: ... and the one-disc residual exceeds this many noise expectations.
+PAIR_NOISE_FACTOR = 2.0
+#: The least disc-like images of a candidate fitted first (by polar moment) ...
+PAIR_FIRST_VIEWS = 12
+#: ... its other images only when this many of those split. On the hexagonal 29 MP
+#: benchmark frame the particles split in the end had 5-12 such splits, 5 % of the
+#: others 3 or more; this halves the fits there.
+PAIR_FIRST_SPLITS = 3
+#: Initial separations in depth of the two points, depth resolutions ``dz``.
+PAIR_STARTS = (0.5, 1.0, 2.0)
+#: Rounds of the assignment of disc centres to points and triangulation.
+PAIR_ITERATIONS = 6
+#: Least median distance of the two points' projections, view px.
+PAIR_MIN_SEPARATION_PX = 1.0
+
+
+def split_pairs(pool: ParticlePool, seg: Segmentation, views, frame: FrameGeometry, *,
+                units: RegionUnits, radii_mm: tuple[float, float], min_views: int,
+                limit_mm: float) -> np.ndarray:
+    """Replace the particles that are two spheres by the two (see the module docstring).
+
+    Parameters
+    ----------
+    pool : ParticlePool
+        The frame's particles, triangulated.
+    seg : Segmentation
+        The segmentation the pool's images come from.
+    views : plenoptrack.lightfield.Views
+        The views it was made from.
+    frame : FrameGeometry
+        Calibration and depth geometry of the frame.
+    units : RegionUnits
+        :func:`plenoptrack.locate.deblend.region_units` of ``seg``.
+    radii_mm : (float, float)
+        Accepted disc radius, object-space mm.
+    min_views : int
+        Least views each of the two is seen in, and least views that split.
+    limit_mm : float
+        Largest reprojection RMS of each of the two, mm.
+
+    Returns
+    -------
+    ndarray of int
+        The new particle rows (two per particle split), triangulated; the pool's images
+        gain the disc centres.
+    """
+    if pool.tri is None or not len(pool.members):
+        return np.zeros(0, np.int64)
+    cand, unit, keep, polar = _candidates(pool, units, min_views)
+    if not len(cand):
+        return np.zeros(0, np.int64)
+
+    def fit(sel: np.ndarray) -> pd.DataFrame:
+        d = deblend_regions(seg, views, np.unique(unit[sel]), radii_mm=radii_mm,
+                            max_components=2, gain=PAIR_GAIN,
+                            noise_factor=PAIR_NOISE_FACTOR, units=units)
+        return d[d["n_components"] == 2] if len(d) else d
+
+    # first the least disc-like images of each candidate; the others of the candidates
+    # that split there
+    rank = np.argsort(-np.where(keep, polar, -np.inf), axis=1, kind="stable")
+    first = np.zeros_like(keep)
+    np.put_along_axis(first, rank[:, :PAIR_FIRST_VIEWS], True, axis=1)
+    first &= keep
+    discs = fit(first)
+    split = np.isin(unit, discs["region"].to_numpy()) & first if len(discs) else first & False
+    go = split.sum(axis=1) >= PAIR_FIRST_SPLITS
+    rest = keep & ~first & go[:, None]
+    if rest.any():
+        discs = pd.concat([discs, fit(rest)], ignore_index=True)
+    if not len(discs):
+        return np.zeros(0, np.int64)
+    discs = discs.reset_index(drop=True)
+    # the two discs of each split region: first and second row of its label
+    lab = discs["region"].to_numpy(np.int64)
+    order = np.argsort(lab, kind="stable")
+    first = order[0::2]
+    by_label = dict(zip(lab[first].tolist(), first.tolist(), strict=True))
+    n_v = pool.n_views
+    split_row = np.full(unit.shape, -1, dtype=np.int64)  # first disc row of each view
+    for c in range(len(cand)):
+        for v in np.flatnonzero(keep[c]):
+            split_row[c, v] = by_label.get(int(unit[c, v]), -1)
+    enough = (split_row >= 0).sum(axis=1) >= min_views
+    cand, split_row = cand[enough], split_row[enough]
+    if not len(cand):
+        return np.zeros(0, np.int64)
+    st = discs[["s_mm", "t_mm"]].to_numpy(float)
+    has = split_row >= 0
+    a = np.full((len(cand), n_v, 2, 2), np.nan)  # candidate, view, disc, (s, t)
+    a[has, 0] = st[split_row[has]]
+    a[has, 1] = st[split_row[has] + 1]
+    xyz, used, rms, first_disc = _two_means(frame, pool.tri.xyz[cand], a, has)
+    # accepted: both seen in enough views, consistent and apart
+    sep = _separation(frame, xyz, has)
+    ok = ((used.sum(axis=2) >= min_views).all(axis=1) & (rms <= limit_mm).all(axis=1)
+          & (sep >= PAIR_MIN_SEPARATION_PX * views.step_mm))
+    if not ok.any():
+        return np.zeros(0, np.int64)
+    return _replace(pool, frame, cand[ok], xyz[ok], discs, split_row[ok], used[ok],
+                    first_disc[ok], min_views)
+
+
+def _candidates(pool: ParticlePool, units: RegionUnits, min_views: int):
+    """Live particles with at least ``min_views`` images that are whole regions of their
+    own, not deblended and not disc-like; their units ``(C, V)``, which to fit and the
+    units' polar moments."""
+    live = np.flatnonzero((pool.members >= 0).any(axis=1)
+                          & np.isfinite(pool.tri.xyz).all(axis=1))
+    m = pool.members[live]
+    used = m >= 0
+    img = np.maximum(m, 0)
+    deb = pool.images["deblended"].to_numpy(bool)
+    region = pool.images["region"].to_numpy(np.int64)
+    label = region[img]
+    unit = units.parent[label - 1]
+    i = unit - 1
+    area = np.maximum(units.area_px[i], 1.0)
+    polar = 2.0 * np.pi * (units.mu_rr[i] + units.mu_cc[i] + 1.0 / 6.0) / area
+    l1, l2 = principal_moments(units.mu_rr[i], units.mu_cc[i], units.mu_rc[i])
+    ecc = np.where(l1 > 0, moments_eccentricity(l1, l2), 0.0)
+    keep = (used & ~deb[img] & (label == unit) & (units.n_pieces[i] == 1)
+            & (polar >= PAIR_MIN_POLAR) & (ecc >= PAIR_MIN_ECCENTRICITY))
+    sel = keep.sum(axis=1) >= min_views
+    return live[sel], unit[sel], keep[sel], polar[sel]
+
+
+def _two_means(frame: FrameGeometry, start: np.ndarray, a: np.ndarray, has: np.ndarray):
+    """Two points per candidate from the two disc centres of its split views.
+
+    Returns the points ``(C, 2, 3)``, the views each kept ``(C, 2, V)``, their RMS
+    ``(C, 2)`` (mm) and whether a view's first disc went to the first point ``(C, V)``,
+    for the best of the starts (lowest summed RMS)."""
+    c_n, n_v = has.shape
+    n_s = len(PAIR_STARTS)
+    half = 0.5 * frame.dz_mm * np.asarray(PAIR_STARTS, float)
+    x = np.repeat(start[:, None, None, :], n_s, axis=1).repeat(2, axis=2)  # (C, S, 2, 3)
+    x[:, :, 0, 2] += half
+    x[:, :, 1, 2] -= half
+    uv = np.broadcast_to(frame.uv_views, (c_n, n_s, 2, n_v, 2))
+    aa = np.broadcast_to(a[:, None], (c_n, n_s, n_v, 2, 2))
+    mask = np.broadcast_to(has[:, None, None, :], (c_n, n_s, 2, n_v))
+    pts = c_n * n_s * 2
+    for _ in range(PAIR_ITERATIONS):
+        pr = frame.model.project(np.repeat(x.reshape(-1, 3), n_v, axis=0),
+                                 uv.reshape(-1, 2)).reshape(c_n, n_s, 2, n_v, 2)
+        keep_order = (_sq(pr[:, :, 0] - aa[..., 0, :]) + _sq(pr[:, :, 1] - aa[..., 1, :])
+                      <= _sq(pr[:, :, 0] - aa[..., 1, :]) + _sq(pr[:, :, 1] - aa[..., 0, :]))
+        st = np.where(keep_order[..., None, None], aa, aa[..., ::-1, :])  # (C, S, V, 2, 2)
+        st = np.moveaxis(st, 3, 2)  # (C, S, 2, V, 2)
+        b = frame.model.triangulate_many(
+            uv.reshape(pts, n_v, 2), np.where(mask[..., None], st, np.nan).reshape(pts, n_v, 2),
+            mask.reshape(pts, n_v), x0=x.reshape(pts, 3), min_views=3)
+        bad = ~np.isfinite(b.xyz).all(axis=1)
+        nxt = np.where(bad[:, None], x.reshape(pts, 3), b.xyz)
+        x = nxt.reshape(c_n, n_s, 2, 3)
+    rms = np.where(np.isfinite(b.rms), b.rms, np.inf).reshape(c_n, n_s, 2)
+    used = b.used.reshape(c_n, n_s, 2, n_v)
+    best = np.argmin(rms.sum(axis=2), axis=1)
+    r = np.arange(c_n)
+    return x[r, best], used[r, best], rms[r, best], keep_order[r, best]
+
+
+def _sq(d: np.ndarray) -> np.ndarray:
+    return (d * d).sum(axis=-1)
+
+
+def _separation(frame: FrameGeometry, xyz: np.ndarray, has: np.ndarray) -> np.ndarray:
+    """Median distance of the two points' projections over the split views, mm."""
+    c_n, n_v = has.shape
+    uv = np.broadcast_to(frame.uv_views, (c_n, 2, n_v, 2)).reshape(-1, 2)
+    pr = frame.model.project(np.repeat(xyz.reshape(-1, 3), n_v, axis=0),
+                             uv).reshape(c_n, 2, n_v, 2)
+    d = np.hypot(*np.moveaxis(pr[:, 0] - pr[:, 1], -1, 0))
+    return np.nanmedian(np.where(has, d, np.nan), axis=1)
+
+
+def _replace(pool: ParticlePool, frame: FrameGeometry, rows: np.ndarray, xyz: np.ndarray,
+             discs: pd.DataFrame, split_row: np.ndarray, used: np.ndarray,
+             first_disc: np.ndarray, min_views: int) -> np.ndarray:
+    """Particles ``rows`` give way to two each (at ``xyz``), made of the disc centres."""
+
+    c_i, v_i = np.nonzero(split_row >= 0)
+    d0 = split_row[c_i, v_i]
+    # which point each disc went to: disc 0 to point 0 where ``first_disc``
+    to0 = first_disc[c_i, v_i]
+    disc_rows = np.concatenate([d0, d0 + 1])
+    point = np.concatenate([np.where(to0, 0, 1), np.where(to0, 1, 0)])
+    cc = np.concatenate([c_i, c_i])
+    vv = np.concatenate([v_i, v_i])
+    kept = used[cc, point, vv]
+    # the merged images the discs replace are retired, the particles' others freed
+    old = pool.members[rows[c_i], v_i]
+    pool.retire(old[old != NO_IMAGE])
+    pool.dissolve(rows)
+    start = len(pool.images)
+    pool.extend(discs.iloc[disc_rows].reset_index(drop=True))
+    new_img = start + np.arange(len(disc_rows))
+    labels = np.where(kept, 2 * cc + point, -1)
+    new_rows = pool.add_particles(new_img, labels, 2 * len(rows))
+    pool.tri = Triangulated.sized(pool.tri, len(pool.members))
+    pool.tri.xyz[new_rows] = xyz.reshape(-1, 3)  # the two-means' points as the start
+    triangulate(pool, frame, new_rows, min_views=min_views)
+    return new_rows
