@@ -43,7 +43,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from bench_locate import STAGES  # noqa: F401 - the stage list, shared
+from bench_locate import STAGES  # the stage list, shared
 
 from plenoptrack.calibration.file import CalibrationFile
 from plenoptrack.io import read_image, write_tiff
