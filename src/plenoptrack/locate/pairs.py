@@ -22,9 +22,11 @@ rejection of discrepant views), from a few initial depth separations
 least ``min_views`` views, both are consistent (reprojection RMS within the frame's
 limit, :func:`plenoptrack.locate.triangulate.inconsistency_limit`) and their images are
 apart (median distance of the projections at least :data:`PAIR_MIN_SEPARATION_PX` view
-px; a single image cut in two gives coinciding points). The merged regions the discs
-came from are retired; the particle's other images are free again, for the adding of
-missing images (Table 15) to give them to whichever of the two they fit.
+px, a single image cut in two gives coinciding points; and at least
+:data:`PAIR_MIN_DEPTH_DZ` dz apart in depth, as a pair the per-view rule misses is).
+The merged regions the discs came from are retired; the particle's other images are
+free again, for the adding of missing images (Table 15) to give them to whichever of the
+two they fit.
 
 References
 ----------
@@ -46,8 +48,8 @@ from plenoptrack.locate.segment import Segmentation
 from plenoptrack.locate.triangulate import FrameGeometry, triangulate
 
 __all__ = ["PAIR_FIRST_SPLITS", "PAIR_FIRST_VIEWS", "PAIR_GAIN", "PAIR_MIN_ECCENTRICITY",
-           "PAIR_MIN_POLAR", "PAIR_MIN_SEPARATION_PX", "PAIR_NOISE_FACTOR", "PAIR_STARTS",
-           "split_pairs"]
+           "PAIR_MIN_DEPTH_DZ", "PAIR_MIN_POLAR", "PAIR_MIN_SEPARATION_PX",
+           "PAIR_NOISE_FACTOR", "PAIR_STARTS", "split_pairs"]
 
 #: The images fitted: a normalised polar moment of inertia of at least this (1 for a
 #: disc) ...
@@ -70,8 +72,14 @@ PAIR_FIRST_SPLITS = 3
 PAIR_STARTS = (0.5, 1.0, 2.0)
 #: Rounds of the assignment of disc centres to points and triangulation.
 PAIR_ITERATIONS = 6
-#: Least median distance of the two points' projections, view px.
+#: Least median distance of the two points' projections, view px ...
 PAIR_MIN_SEPARATION_PX = 1.0
+#: ... and least depth between them, ``dz``. Two spheres at one depth are as far apart in
+#: every view; where the per-view deblending does not split their images, nothing more
+#: is seen in all views together, and a fragment or an asymmetric image cut in two gives
+#: two points side by side. (The 20 particles split on the two 29 MP benchmark frames were
+#: 0.64-5.2 dz deep.)
+PAIR_MIN_DEPTH_DZ = 0.5
 
 
 def split_pairs(pool: ParticlePool, seg: Segmentation, views, frame: FrameGeometry, *,
@@ -154,7 +162,8 @@ def split_pairs(pool: ParticlePool, seg: Segmentation, views, frame: FrameGeomet
     # accepted: both seen in enough views, consistent and apart
     sep = _separation(frame, xyz, has)
     ok = ((used.sum(axis=2) >= min_views).all(axis=1) & (rms <= limit_mm).all(axis=1)
-          & (sep >= PAIR_MIN_SEPARATION_PX * views.step_mm))
+          & (sep >= PAIR_MIN_SEPARATION_PX * views.step_mm)
+          & (np.abs(xyz[:, 0, 2] - xyz[:, 1, 2]) >= PAIR_MIN_DEPTH_DZ * frame.dz_mm))
     if not ok.any():
         return np.zeros(0, np.int64)
     return _replace(pool, frame, cand[ok], xyz[ok], discs, split_row[ok], used[ok],

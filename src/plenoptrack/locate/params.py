@@ -107,7 +107,8 @@ class LocateParams:
         Once no more particles are found, re-measure the regions that are not disc-like
         as unions of 1-6 discs (:mod:`plenoptrack.locate.deblend`) and run the loop again
         with the disc centres: particles that overlap a neighbour in every view are
-        located (False: the behaviour of Hall (2019)).
+        located; then split the particles that are two spheres merged in every view
+        (:mod:`plenoptrack.locate.pairs`). False: the behaviour of Hall (2019).
     seed : int
         Random state of k-means.
     depth_margin : float
@@ -180,7 +181,8 @@ class LocateParams:
     max_rounds: int = _param(5, "Most passes of the cluster / triangulate / add loop.")
     deblend: bool = _param(
         True, "Re-measure merged particle images as unions of discs and locate the "
-        "particles hidden in them (off: the method of Hall (2019)).")
+        "particles hidden in them, pairs merged in every view included (off: the method "
+        "of Hall (2019)).")
     seed: int = _param(0, "Random state of k-means.")
     add_rms_factor: float = _param(
         6.0, "An added image may lie this many reprojection RMS from its prediction.")
