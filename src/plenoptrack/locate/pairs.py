@@ -70,7 +70,8 @@ PAIR_FIRST_VIEWS = 12
 PAIR_FIRST_SPLITS = 3
 #: Initial separations in depth of the two points, depth resolutions ``dz``.
 PAIR_STARTS = (0.5, 1.0, 2.0)
-#: Rounds of the assignment of disc centres to points and triangulation.
+#: Most rounds of the assignment of disc centres to points and triangulation (it stops
+#: once no assignment changes).
 PAIR_ITERATIONS = 6
 #: Least median distance of the two points' projections, view px ...
 PAIR_MIN_SEPARATION_PX = 1.0
@@ -210,11 +211,15 @@ def _two_means(frame: FrameGeometry, start: np.ndarray, a: np.ndarray, has: np.n
     aa = np.broadcast_to(a[:, None], (c_n, n_s, n_v, 2, 2))
     mask = np.broadcast_to(has[:, None, None, :], (c_n, n_s, 2, n_v))
     pts = c_n * n_s * 2
+    last = None
     for _ in range(PAIR_ITERATIONS):
         pr = frame.model.project(np.repeat(x.reshape(-1, 3), n_v, axis=0),
                                  uv.reshape(-1, 2)).reshape(c_n, n_s, 2, n_v, 2)
         keep_order = (_sq(pr[:, :, 0] - aa[..., 0, :]) + _sq(pr[:, :, 1] - aa[..., 1, :])
                       <= _sq(pr[:, :, 0] - aa[..., 1, :]) + _sq(pr[:, :, 1] - aa[..., 0, :]))
+        if last is not None and np.array_equal(keep_order, last):
+            break  # the assignment is settled: ``x`` is its triangulation
+        last = keep_order
         st = np.where(keep_order[..., None, None], aa, aa[..., ::-1, :])  # (C, S, V, 2, 2)
         st = np.moveaxis(st, 3, 2)  # (C, S, 2, V, 2)
         b = frame.model.triangulate_many(
