@@ -249,7 +249,11 @@ def run_case(case: Case, grid, cal, wf, reps: int, params: LocateParams) -> dict
     truth = truth_of(case, cam)
     dz = cam.resolution().dz_mm
     best = None
+    views = r = None
     for _ in range(reps):
+        # the previous call's views and result are let go first: held while the next call
+        # runs, they added up to 0.4 GB to its peak (the views are the same every call)
+        views = r = None
         _reset_peak()
         rss0 = _status_mib("VmRSS")
         t = time.perf_counter()
@@ -260,8 +264,8 @@ def run_case(case: Case, grid, cal, wf, reps: int, params: LocateParams) -> dict
         peak = _status_mib("VmHWM")
         if best is None or el < best["t_s"]:
             best = {"t_s": el, "decode_views_s": t_views, "rss_before_mib": rss0,
-                    "peak_rss_mib": peak, "r": r, "views": views}
-    r, views = best.pop("r"), best.pop("views")
+                    "peak_rss_mib": peak, "r": r}
+    r = best.pop("r")
     info = r.info
     s = score_particles(r.particles, truth)
     in_field = visible_views(truth, cal.model, views,
