@@ -10,10 +10,12 @@ hexagonal 29 MP benchmark rig, ``benchmarks/bench_locate_scaling.py``), and the
 per-view deblending (:mod:`plenoptrack.locate.deblend`) does not split such regions: in
 one view the second disc lowers the residual by too little to be told from noise.
 
-Seen through all views together the evidence is clear. :func:`split_pairs` fits every
-not disc-like image of a particle with two discs under a lenient rule (``gain`` 0.95,
+Seen through all views together the evidence is clear. :func:`split_pairs` fits the
+not disc-like images of a particle with two discs under a lenient rule (``gain`` 0.95,
 ``noise_factor`` 2: :data:`PAIR_GAIN`, :data:`PAIR_NOISE_FACTOR`); a single sphere's
-images give two plausible discs in 0-7 of ~55 views, a pair's in 13-32. Where at least
+images give two plausible discs in 0-7 of ~55 views, a pair's in 13-32. The
+:data:`PAIR_FIRST_VIEWS` least disc-like are fitted first, the others only where
+:data:`PAIR_FIRST_SPLITS` of those split. Where at least
 ``min_views`` views split, the two disc centres of each view are assigned to two points
 in space by alternating (a two-means in object space): project both points into every
 view, give each the nearer disc, triangulate both (Hall (2019) Table 14, with its
@@ -132,24 +134,19 @@ def split_pairs(pool: ParticlePool, seg: Segmentation, views, frame: FrameGeomet
     np.put_along_axis(first, rank[:, :PAIR_FIRST_VIEWS], True, axis=1)
     first &= keep
     discs = fit(first)
-    split = np.isin(unit, discs["region"].to_numpy()) & first if len(discs) else first & False
+    split = first & np.isin(unit, discs["region"].to_numpy()) if len(discs) else first & False
     go = split.sum(axis=1) >= PAIR_FIRST_SPLITS
     rest = keep & ~first & go[:, None]
     if rest.any():
         discs = pd.concat([discs, fit(rest)], ignore_index=True)
     if not len(discs):
         return np.zeros(0, np.int64)
-    discs = discs.reset_index(drop=True)
-    # the two discs of each split region: first and second row of its label
-    lab = discs["region"].to_numpy(np.int64)
-    order = np.argsort(lab, kind="stable")
-    first = order[0::2]
-    by_label = dict(zip(lab[first].tolist(), first.tolist(), strict=True))
+    # the two discs of each split region are consecutive rows, sorted by its label
+    discs = discs.sort_values("region", kind="stable", ignore_index=True)
+    lab = discs["region"].to_numpy(np.int64)[0::2]
+    at = np.minimum(np.searchsorted(lab, unit), len(lab) - 1)
+    split_row = np.where(keep & (lab[at] == unit), 2 * at, -1)  # first disc of each view
     n_v = pool.n_views
-    split_row = np.full(unit.shape, -1, dtype=np.int64)  # first disc row of each view
-    for c in range(len(cand)):
-        for v in np.flatnonzero(keep[c]):
-            split_row[c, v] = by_label.get(int(unit[c, v]), -1)
     enough = (split_row >= 0).sum(axis=1) >= min_views
     cand, split_row = cand[enough], split_row[enough]
     if not len(cand):
@@ -163,7 +160,7 @@ def split_pairs(pool: ParticlePool, seg: Segmentation, views, frame: FrameGeomet
     # accepted: both seen in enough views, consistent and apart
     sep = _separation(frame, xyz, has)
     ok = ((used.sum(axis=2) >= min_views).all(axis=1) & (rms <= limit_mm).all(axis=1)
-          & (sep >= PAIR_MIN_SEPARATION_PX * views.step_mm)
+          & (sep >= PAIR_MIN_SEPARATION_PX * frame.step_mm)
           & (np.abs(xyz[:, 0, 2] - xyz[:, 1, 2]) >= PAIR_MIN_DEPTH_DZ * frame.dz_mm))
     if not ok.any():
         return np.zeros(0, np.int64)

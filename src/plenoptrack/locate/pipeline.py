@@ -535,8 +535,8 @@ def _split_pairs(pool: ParticlePool, seg: Segmentation, units: RegionUnits, view
     two (:mod:`plenoptrack.locate.pairs`); the images of the views where they did not
     split are offered to both (Table 15). Returns the number of particles split."""
     params, frame = setup.params, setup.frame
-    limit = inconsistency_limit(pool, factor=params.inconsistent_factor,
-                                floor_mm=params.inconsistent_floor_px * frame.step_mm)
+    limit = inconsistency_limit(pool, factor=setup.add.inconsistent_factor,
+                                floor_mm=setup.add.inconsistent_floor_mm)
     rows = split_pairs(pool, seg, views, frame, units=units, radii_mm=params.radii_mm,
                        min_views=params.min_views, limit_mm=limit)
     if not len(rows):
