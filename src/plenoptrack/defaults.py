@@ -33,3 +33,7 @@ FOCUS_STACKS = ("calibrated", "thinlens")
 #: skewness of the flattened views, dark particles on a bright background (backlit
 #: shadows), bright particles on a dark background.
 PARTICLE_POLARITIES = ("auto", "dark", "bright")
+
+#: Normal-consistent scale of the median absolute deviation: ``sigma = MAD_TO_SIGMA *
+#: median |x - median x|`` for normally distributed ``x`` (1 / Phi^-1(3/4)).
+MAD_TO_SIGMA = 1.4826

@@ -19,6 +19,7 @@ import numpy as np
 from numba import njit, prange
 
 from plenoptrack._shared._regions_kernels import find_root
+from plenoptrack.defaults import MAD_TO_SIGMA
 
 __all__ = ["histograms", "level_kernel", "moments_kernel", "nearest_in_row", "region_pass",
            "relabel_pieces", "split_kernel"]
@@ -190,7 +191,7 @@ def region_pass(lab, sig, idx, view, bbox, reach, grow, level, touch, wsum, wr,
         if nb >= 8:
             ring = buf[:nb]
             med = np.median(ring)
-            ring_noise[q] = 1.4826 * np.median(np.abs(ring - med))
+            ring_noise[q] = MAD_TO_SIGMA * np.median(np.abs(ring - med))
         else:
             ring_noise[q] = 0.0
         tw = 0.0

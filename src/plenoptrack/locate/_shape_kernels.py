@@ -17,6 +17,7 @@ from numba import njit, prange
 
 from plenoptrack._shared._regions_kernels import eccentricity, principal_moments
 from plenoptrack._shared._threshold_kernels import otsu_values
+from plenoptrack.defaults import MAD_TO_SIGMA
 from plenoptrack.lightfield.refocus import bilinear_acc
 
 __all__ = ["dilate_l1", "measure_kernel", "patch_kernel", "skimage_orientation"]
@@ -121,7 +122,7 @@ def measure_kernel(patch, foreign, h, dark, contrast, margin, min_sigma, min_con
         return 1
     back = flat[back_px.ravel()]
     bg = np.median(back)
-    sigma = 1.4826 * np.median(np.abs(back - bg))
+    sigma = MAD_TO_SIGMA * np.median(np.abs(back - bg))
     inside = flat[region.ravel()]
     extreme = inside.min() if dark else inside.max()
     depth = bg - extreme if dark else extreme - bg

@@ -80,6 +80,7 @@ import numpy as np
 import pandas as pd
 
 from plenoptrack._shared import regions
+from plenoptrack.defaults import MAD_TO_SIGMA
 from plenoptrack.errors import PlenoptrackError
 from plenoptrack.locate import _cluster_kernels as kernels
 
@@ -555,7 +556,7 @@ def _consistent_core(mem, full, u, v, s, t, view, tol, min_views):
     if med > tol:
         return mem[:0]
     res = np.hypot(s[full] - ms - k * (u[full] - mu), t[full] - mt - k * (v[full] - mv))
-    core = full[res <= max(5.0 * 1.4826 * med, 4.0 * tol)]
+    core = full[res <= max(5.0 * MAD_TO_SIGMA * med, 4.0 * tol)]
     if len(np.unique(view[core])) < min_views:
         return mem[:0]
     return core

@@ -44,6 +44,7 @@ import pandas as pd
 from plenoptrack._shared.regions import label
 from plenoptrack.calibration.file import model_of
 from plenoptrack.calibration.stack import ObjectGrid, iter_object_planes, object_grid
+from plenoptrack.defaults import MAD_TO_SIGMA
 from plenoptrack.errors import ParameterError
 from plenoptrack.locate import _focus_kernels
 from plenoptrack.locate.params import FocusParams
@@ -136,7 +137,7 @@ def tile_thresholds(image: np.ndarray, tile_px: int, sigma: float, min_contrast:
                 continue
             level = float(np.quantile(v, LEVEL_QUANTILE if dark else 1.0 - LEVEL_QUANTILE))
             bg = v[v >= np.median(v)] if dark else v[v <= np.median(v)]
-            noise = 1.4826 * float(np.median(np.abs(bg - np.median(bg))))
+            noise = MAD_TO_SIGMA * float(np.median(np.abs(bg - np.median(bg))))
             gap = max(sigma * noise, min_contrast * abs(level))
             thr[i, j] = level - gap if dark else level + gap
     if np.isnan(thr).all():

@@ -67,6 +67,7 @@ from plenoptrack._shared import otsu_from_histogram
 from plenoptrack._shared.background import flatten
 from plenoptrack._shared.regions import eccentricity as moments_eccentricity
 from plenoptrack._shared.regions import label, major_axis_angle, principal_moments
+from plenoptrack.defaults import MAD_TO_SIGMA
 from plenoptrack.errors import PlenoptrackError
 from plenoptrack.locate import _segment_kernels as kernels
 
@@ -565,7 +566,7 @@ def _robust_level(sig: np.ndarray, stride: int = 3) -> tuple[np.ndarray, np.ndar
     med = np.empty(s.shape[0])
     mad = np.empty(s.shape[0])
     kernels.level_kernel(s, int(stride), med, mad)
-    return med, 1.4826 * mad
+    return med, MAD_TO_SIGMA * mad
 
 
 def _split_merged(lab: np.ndarray, reg: RegionTable, sig: np.ndarray,

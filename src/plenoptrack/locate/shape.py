@@ -51,6 +51,7 @@ from scipy.spatial import cKDTree
 
 from plenoptrack._shared.regions import eccentricity, principal_moments
 from plenoptrack.calibration.models.base import LightFieldModel
+from plenoptrack.defaults import MAD_TO_SIGMA
 from plenoptrack.errors import PlenoptrackError
 from plenoptrack.lightfield.views import Views
 from plenoptrack.locate import _shape_kernels as kernels
@@ -358,7 +359,7 @@ def _measure_one(patch: np.ndarray, h: float, dark: bool, method: str,
     if back.sum() < 3:
         return nan
     bg = float(np.median(patch[back]))
-    sigma = 1.4826 * float(np.median(np.abs(patch[back] - bg)))
+    sigma = MAD_TO_SIGMA * float(np.median(np.abs(patch[back] - bg)))
     depth = bg - float(patch[region].min()) if dark else float(patch[region].max()) - bg
     if not depth > max(MIN_CONTRAST_SIGMA * sigma, MIN_CONTRAST * abs(bg)):
         return nan

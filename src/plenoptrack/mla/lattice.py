@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from plenoptrack.defaults import MAD_TO_SIGMA
 from plenoptrack.errors import PlenoptrackError
 from plenoptrack.mla.grid import N_POLY, MicrolensGrid, poly_terms
 
@@ -427,7 +428,7 @@ def _dark_reason(img: np.ndarray) -> str | None:
     """
     rstep = max(1, img.shape[0] // 256)
     rows = img[::rstep]
-    noise = 1.4826 * float(np.median(np.abs(np.diff(rows, axis=1)))) / np.sqrt(2.0)
+    noise = MAD_TO_SIGMA * float(np.median(np.abs(np.diff(rows, axis=1)))) / np.sqrt(2.0)
     p_lo, p_hi = np.percentile(rows, [0.5, 99.5])
     if p_hi - p_lo <= 8.0 * noise or p_hi <= 0:
         return (f"its brightness range ({p_hi - p_lo:.3g} counts, 0.5-99.5 percentile) is "

@@ -29,6 +29,7 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 
+from plenoptrack.defaults import MAD_TO_SIGMA
 from plenoptrack.errors import PlenoptrackError
 
 if TYPE_CHECKING:
@@ -397,7 +398,7 @@ class LightFieldModel(ABC):
             r = self._residuals(x, uv, st, mask, w)
             norm = np.where(mask, np.hypot(r[..., 0], r[..., 1]), np.nan)
             comp = np.where(mask[..., None], np.abs(r), np.nan).reshape(p, -1)
-            sigma = 1.4826 * np.nanmedian(comp, axis=1)
+            sigma = MAD_TO_SIGMA * np.nanmedian(comp, axis=1)
             limit = np.maximum(k_sigma * sigma, floor_mm)
             worst = np.nanargmax(np.where(mask, norm, -1.0), axis=1)
             wn = norm[np.arange(p), worst]

@@ -29,10 +29,10 @@ from plenoptrack.calibration.models.polynomial import (
 )
 from plenoptrack.calibration.models.registry import model_class
 from plenoptrack.camera import Camera
-from plenoptrack.defaults import CALIBRATION_METHODS
+from plenoptrack.defaults import CALIBRATION_METHODS, MAD_TO_SIGMA
 from plenoptrack.errors import PlenoptrackError
 
-__all__ = ["MAD_TO_SIGMA", "ROBUST_MAX_FRACTION", "ROBUST_SIGMAS", "PlaneFits", "fit_model",
+__all__ = ["ROBUST_MAX_FRACTION", "ROBUST_SIGMAS", "PlaneFits", "fit_model",
            "noise_table", "plane_fits"]
 
 #: The robust re-fit drops observations whose residual exceeds the median by this many
@@ -40,8 +40,6 @@ __all__ = ["MAD_TO_SIGMA", "ROBUST_MAX_FRACTION", "ROBUST_SIGMAS", "PlaneFits", 
 ROBUST_SIGMAS = 5.0
 #: ... when they are at most this fraction of the observations.
 ROBUST_MAX_FRACTION = 0.01
-#: Median absolute deviation -> standard deviation of a normal distribution.
-MAD_TO_SIGMA = 1.4826
 
 
 def fit_model(obs: pd.DataFrame, method: str = CALIBRATION_METHODS[0], *, order: int = 3,
