@@ -50,7 +50,8 @@ def compile_cmd(
 
     Without it the first call of each verb after an installation compiles its kernels
     (about 45 s for `locate`); after it every verb loads them in well under a second.
-    The README's install line runs it.
+    It also writes the .pyc files of the package's sources, which Python does not write
+    itself where PYTHONDONTWRITEBYTECODE is set. The README's install line runs it.
     """
     from plenoptrack.runtime import precompile
 
