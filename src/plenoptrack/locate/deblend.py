@@ -73,6 +73,17 @@ class RegionUnits:
     peak: np.ndarray  #: highest signal in the unit
     view: np.ndarray  #: the view of the unit
 
+    def shape(self) -> tuple[np.ndarray, np.ndarray]:
+        """How far each unit is from a disc: its normalised polar moment of inertia
+        ``2 pi (mu_rr + mu_cc + 1/6) / area`` (1 for a disc) and its eccentricity (NaN
+        where the unit has no extent, a single pixel: no comparison holds for it)."""
+        polar = 2.0 * np.pi * (self.mu_rr + self.mu_cc + 1.0 / 6.0) / np.maximum(
+            self.area_px, 1)
+        l1, l2 = principal_moments(self.mu_rr, self.mu_cc, self.mu_rc)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            ecc = np.where(l1 > 0, moments_eccentricity(l1, l2), np.nan)
+        return polar, ecc
+
 
 def region_units(seg: Segmentation) -> RegionUnits:
     """Properties of the connected regions of a segmentation, one per unit
@@ -121,10 +132,9 @@ def deblend_candidates(seg: Segmentation, *, min_area_px: int = 8,
     u = units if units is not None else region_units(seg)
     own = u.parent == np.arange(1, len(u.parent) + 1)
     area = u.area_px
-    polar = 2.0 * np.pi * (u.mu_rr + u.mu_cc + 1.0 / 6.0) / np.maximum(area, 1)
-    l1, l2 = principal_moments(u.mu_rr, u.mu_cc, u.mu_rc)
+    polar, ecc = u.shape()
     # an eccentricity needs an extent: a one-pixel unit is a candidate by its polar moment
-    elongated = (moments_eccentricity(l1, l2) >= min_eccentricity) & (l1 > 0)
+    elongated = ecc >= min_eccentricity  # False where NaN
     shape = (polar >= polar_any) | ((polar >= min_polar) & elongated)
     ok = own & (area >= min_area_px) & (area <= max_area_px)
     ok &= shape | (u.n_pieces > 1)

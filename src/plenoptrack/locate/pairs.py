@@ -42,8 +42,6 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from plenoptrack._shared.regions import eccentricity as moments_eccentricity
-from plenoptrack._shared.regions import principal_moments
 from plenoptrack.locate.deblend import RegionUnits, deblend_regions
 from plenoptrack.locate.pool import NO_IMAGE, ParticlePool, Triangulated
 from plenoptrack.locate.segment import Segmentation
@@ -134,7 +132,7 @@ def split_pairs(pool: ParticlePool, seg: Segmentation, views, frame: FrameGeomet
     np.put_along_axis(first, rank[:, :PAIR_FIRST_VIEWS], True, axis=1)
     first &= keep
     discs = fit(first)
-    split = first & np.isin(unit, discs["region"].to_numpy()) if len(discs) else first & False
+    split = first & np.isin(unit, discs["region"].to_numpy(np.int64))
     go = split.sum(axis=1) >= PAIR_FIRST_SPLITS
     rest = keep & ~first & go[:, None]
     if rest.any():
@@ -182,12 +180,9 @@ def _candidates(pool: ParticlePool, units: RegionUnits, min_views: int):
     label = region[img]
     unit = units.parent[label - 1]
     i = unit - 1
-    area = np.maximum(units.area_px[i], 1.0)
-    polar = 2.0 * np.pi * (units.mu_rr[i] + units.mu_cc[i] + 1.0 / 6.0) / area
-    l1, l2 = principal_moments(units.mu_rr[i], units.mu_cc[i], units.mu_rc[i])
-    ecc = np.where(l1 > 0, moments_eccentricity(l1, l2), 0.0)
+    polar, ecc = (q[i] for q in units.shape())
     keep = (used & ~deb[img] & (label == unit) & (units.n_pieces[i] == 1)
-            & (polar >= PAIR_MIN_POLAR) & (ecc >= PAIR_MIN_ECCENTRICITY))
+            & (polar >= PAIR_MIN_POLAR) & (ecc >= PAIR_MIN_ECCENTRICITY))  # NaN: False
     sel = keep.sum(axis=1) >= min_views
     return live[sel], unit[sel], keep[sel], polar[sel]
 
@@ -219,9 +214,9 @@ def _two_means(frame: FrameGeometry, start: np.ndarray, a: np.ndarray, has: np.n
         last = keep_order
         st = np.where(keep_order[..., None, None], aa, aa[..., ::-1, :])  # (C, S, V, 2, 2)
         st = np.moveaxis(st, 3, 2)  # (C, S, 2, V, 2)
-        b = frame.model.triangulate_many(
-            uv.reshape(pts, n_v, 2), np.where(mask[..., None], st, np.nan).reshape(pts, n_v, 2),
-            mask.reshape(pts, n_v), x0=x.reshape(pts, 3), min_views=3)
+        b = frame.model.triangulate_many(  # the views that did not split are NaN in ``a``
+            uv.reshape(pts, n_v, 2), st.reshape(pts, n_v, 2), mask.reshape(pts, n_v),
+            x0=x.reshape(pts, 3), min_views=3)
         bad = ~np.isfinite(b.xyz).all(axis=1)
         nxt = np.where(bad[:, None], x.reshape(pts, 3), b.xyz)
         x = nxt.reshape(c_n, n_s, 2, 3)
