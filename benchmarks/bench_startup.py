@@ -229,7 +229,7 @@ def main() -> None:
     if "first locate after precompile" in figures:
         n = sum(figures["first locate after precompile"]["kernels_compiled"].values())
         print(f"kernel signatures compiled by the first locate after precompile: {n}")
-    _save(rows, figures, a.reps)
+    _save(rows, figures, a.reps, a.no_cold)
 
 
 def _floor(data: Path, reps: int, rows: list[list], figures: dict) -> float:
@@ -248,27 +248,19 @@ def _floor(data: Path, reps: int, rows: list[list], figures: dict) -> float:
     return figures["dependency floor (imports + one cached kernel)"]["min_s"]
 
 
-def _save(rows: list[list], figures: dict, reps: int) -> None:
+def _save(rows: list[list], figures: dict, reps: int, no_cold: bool) -> None:
+    """Save the figures; a run without the empty-cache items (``--no-cold``) is a variant,
+    so that it never replaces the complete run's figures."""
     title = "Start-up: fresh command-line processes against a warm process"
     notes = [f"fresh-process figures: fastest and median of {reps} calls; warm process: "
              f"calls 2..{reps + 1} of plenoptrack.cli.main in one interpreter",
              "empty cache: NUMBA_CACHE_DIR pointing at a fresh folder"]
     sys.path.insert(0, str(HERE))
-    try:
-        from _results import save, table
-    except ImportError:  # the shared writer is not there: same layout, written here
-        out = HERE / "results" / "startup.json"
-        out.parent.mkdir(exist_ok=True)
-        out.write_text(json.dumps({"benchmark": "startup", "title": title,
-                                   "script": "benchmarks/bench_startup.py",
-                                   "tables": [{"caption": title,
-                                               "columns": ["item", "how", "fastest_s",
-                                                           "median_s"], "rows": rows}],
-                                   "notes": notes, "data": figures}, indent=2) + "\n")
-    else:
-        out = save("startup", title=title, script="benchmarks/bench_startup.py",
-                   tables=[table(title, ["item", "how", "fastest_s", "median_s"], rows)],
-                   notes=notes, data=figures)
+    from _results import save, table
+
+    out = save("startup", title=title, script="benchmarks/bench_startup.py",
+               tables=[table(title, ["item", "how", "fastest_s", "median_s"], rows)],
+               notes=notes, data=figures, variant="no_cold" if no_cold else None)
     print(f"-> {out}")
 
 
