@@ -140,10 +140,10 @@ def _table() -> dict[str, list[tuple[Any, ...]]]:
              A(f8, 1), A(f8, 1), A(f8, 1), A(f8, 1), A(f8, 1)),
         ],
         "plenoptrack.locate._segment_kernels:relabel_pieces": [
-            (A(i4, 3), A(i4, 3), A(i8, 1), A(i8, 1), A(i8, 2), A(i8, 1)),
+            (A(i4, 3), A(i8, 1), A(i4, 1), A(i8, 1), A(i8, 1), A(i8, 2), A(i8, 1)),
         ],
         "plenoptrack.locate._segment_kernels:split_kernel": [
-            (A(i4, 3), A(i8, 1), A(i8, 1), A(i8, 2), f8, i8, A(i4, 3), A(i8, 1)),
+            (A(i4, 3), A(i8, 1), A(i8, 1), A(i8, 2), f8, i8, A(i8, 1), A(i4, 1), A(i8, 1)),
         ],
         "plenoptrack._shared._regions_kernels:find_root": [(A(i8, 1), i8)],
         "plenoptrack.locate._cluster_kernels:kmeanspp_kernel": [

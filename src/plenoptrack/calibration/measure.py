@@ -112,10 +112,8 @@ _DOT_COLUMNS = ("view", "i", "j", "row", "col")
 
 
 def _geometry(views):
-    """The views' geometry without their images and light field (for the columns that
-    follow from it)."""
-    return replace(views, images=np.empty((views.n_views, 0, 0), dtype=np.float32),
-                   native=None)
+    """The views' geometry without their images (for the columns that follow from it)."""
+    return replace(views, images=np.empty((views.n_views, 0, 0), dtype=np.float32))
 
 
 def _observation_table(parts: list, spacing_mm: float) -> pd.DataFrame:

@@ -209,9 +209,10 @@ class Views(ViewGeometry):
     camera : Camera or None
         Needed for the millimetre properties (``has_optics``); pixel-unit work
         (``offsets_px``, ``x0_px``, ``step_px``, refocusing by shift) needs none.
-    native : LightField or None
-        The exact native samples the views were made from (for centroid work on the
-        hexagonal lattice).
+
+    The native samples the views were resampled from are not kept: as large as the
+    views themselves, nothing downstream reads them (keep the :class:`LightField` where
+    it is needed).
     """
 
     images: np.ndarray
@@ -221,7 +222,6 @@ class Views(ViewGeometry):
     step_px: float
     grid: MicrolensGrid
     camera: Camera | None = None
-    native: LightField | None = None
 
     @property
     def n_views(self) -> int:
@@ -366,4 +366,4 @@ def perspective_views(lf: LightField, *, step_px: float | None = None,
     rs = resampler if resampler is not None else cached_resampler(lf.grid, step_px)
     imgs = rs.apply(lf.samples)
     return Views(images=imgs, offsets_px=lf.offsets_px.copy(), x0_px=rs.x0_px, y0_px=rs.y0_px,
-                 step_px=rs.step_px, grid=lf.grid, camera=lf.camera, native=lf)
+                 step_px=rs.step_px, grid=lf.grid, camera=lf.camera)

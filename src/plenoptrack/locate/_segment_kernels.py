@@ -230,7 +230,7 @@ def region_pass(lab, sig, idx, view, bbox, reach, grow, level, touch, wsum, wr,
 
 
 @njit(parallel=True, cache=True)
-def split_kernel(lab, idx, view, bbox, h, min_piece, piece, count):  # pragma: no cover
+def split_kernel(lab, idx, view, bbox, h, min_piece, start, piece, count):  # pragma: no cover
     """Split the regions ``idx`` (0-based label numbers) along the necks of their distance
     transform: the h-maxima watershed of the Euclidean distance to the background.
 
@@ -239,8 +239,9 @@ def split_kernel(lab, idx, view, bbox, h, min_piece, piece, count):  # pragma: n
     (union-find, 8-connected); when two basins meet, the one with the lower peak is merged
     into the other if its dynamic (peak - meeting level) is below ``h`` px or its area
     below ``min_piece`` px, else they stay apart (the meeting pixel joins the neighbour
-    of the largest distance). Writes the piece number (1..k) of every pixel of the region
-    into ``piece`` and ``k`` into ``count[q]``."""
+    of the largest distance). Writes the piece number (1..k) of every pixel of region
+    ``q`` into its bounding-box window of the flat ``piece`` (row-major, from
+    ``start[q]``; 0 outside the region) and ``k`` into ``count[q]``."""
     n_v, n_r, n_c = lab.shape
     for q in prange(len(idx)):
         i = idx[q]
@@ -333,13 +334,16 @@ def split_kernel(lab, idx, view, bbox, h, min_piece, piece, count):  # pragma: n
         # number the basins that remain
         cnt = 0
         lab_of = np.zeros(npx, dtype=np.int64)
+        s0 = start[q]
+        for k in range(npx):
+            piece[s0 + k] = 0
         for k in range(nf):
             p = fg[k]
             root = find_root(parent, p)
             if lab_of[root] == 0:
                 cnt += 1
                 lab_of[root] = cnt
-            piece[m, r0 + p // wc, c0 + p % wc] = lab_of[root]
+            piece[s0 + p] = lab_of[root]
         count[q] = cnt
 
 
@@ -359,17 +363,21 @@ def nearest_in_row(gcol, base, c, start, stop, step, best):  # pragma: no cover 
 
 
 @njit(cache=True)
-def relabel_pieces(lab, piece, idx, view, bbox, first):  # pragma: no cover - numba
-    """Pieces 2..k of region ``idx[q]`` get labels ``first[q] + 1, ...``; piece 1 keeps
-    the region's label. Serial: it visits only the bounding boxes of the split regions,
-    which threads would not shorten by what they add to the compile time."""
+def relabel_pieces(lab, start, piece, idx, view, bbox, first):  # pragma: no cover - numba
+    """Pieces 2..k of region ``idx[q]`` (``piece`` as :func:`split_kernel` wrote it) get
+    labels ``first[q] + 1, ...``; piece 1 keeps the region's label. Serial: it visits
+    only the bounding boxes of the split regions, which threads would not shorten by what
+    they add to the compile time."""
     for q in range(len(idx)):
         i = idx[q]
         L = i + 1
         m = view[i]
-        for r in range(bbox[i, 0], bbox[i, 2] + 1):
-            for c in range(bbox[i, 1], bbox[i, 3] + 1):
+        r0, c0 = bbox[i, 0], bbox[i, 1]
+        wc = bbox[i, 3] - c0 + 1
+        s0 = start[q]
+        for r in range(r0, bbox[i, 2] + 1):
+            for c in range(c0, bbox[i, 3] + 1):
                 if lab[m, r, c] == L:
-                    k = piece[m, r, c]
+                    k = piece[s0 + (r - r0) * wc + (c - c0)]
                     if k > 1:
                         lab[m, r, c] = first[q] + k - 1

@@ -585,17 +585,21 @@ def _split_merged(lab: np.ndarray, reg: RegionTable, sig: np.ndarray,
     cand = np.flatnonzero((polar > SPLIT_POLAR) & (area >= 3 * min_area_px))
     if not len(cand):
         return lab, reg
-    piece = np.empty(lab.shape, dtype=np.int32)
+    # the piece numbers of each candidate's bounding box, one after the other
+    bb = reg.bbox[cand]
+    size = (bb[:, 2] - bb[:, 0] + 1) * (bb[:, 3] - bb[:, 1] + 1)
+    start = np.concatenate([[0], np.cumsum(size)[:-1]]).astype(np.int64)
+    piece = np.empty(int(size.sum()), dtype=np.int32)
     count = np.zeros(len(cand), dtype=np.int64)
     kernels.split_kernel(lab, cand.astype(np.int64), reg.view, reg.bbox, float(SPLIT_H_PX),
-                         int(min_area_px), piece, count)
+                         int(min_area_px), start, piece, count)
     split = count > 1
     if not split.any():
         return lab, reg
     idx = cand[split]
     first = n + np.concatenate([[0], np.cumsum(count[split] - 1)[:-1]])
-    kernels.relabel_pieces(lab, piece, idx.astype(np.int64), reg.view, reg.bbox,
-                           first.astype(np.int64))
+    kernels.relabel_pieces(lab, start[split], piece, idx.astype(np.int64), reg.view,
+                           reg.bbox, first.astype(np.int64))
     n_new = int(n + (count[split] - 1).sum())
     parent = np.arange(1, n_new + 1, dtype=np.int64)
     parent[n:] = np.repeat(idx + 1, count[split] - 1)
