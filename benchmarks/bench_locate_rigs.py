@@ -15,7 +15,9 @@ Backlit spheres 0.5-1 mm over 90 % of the field and +-6 mm (+-12 mm on the low
 magnification) in depth, 4 frames per case, at two densities (12 and 25 spheres: on this
 sensor a quarter of the 1.7 MP one, 25 is as dense as 100 there). Printed per case and
 centroid mode: the yield over the spheres in the field (>= 10 views hold the whole image,
-:func:`plenoptrack.simulate.experiment.visible_views`), ghosts, mean and sigma z / dz.
+:func:`plenoptrack.evaluate.visible_views`) and over those of them that are resolvable
+(clear of every other sphere's image in at least ``min_views`` views,
+:func:`plenoptrack.evaluate.clean_views`), ghosts, mean and sigma z / dz.
 
 Usage::
 
@@ -37,13 +39,21 @@ from dataclasses import replace
 
 import numpy as np
 
-from plenoptrack.evaluate import score_particles, simulated_calibration, visible_views
+from plenoptrack.evaluate import (
+    clean_views,
+    score_particles,
+    simulated_calibration,
+    visible_views,
+)
 from plenoptrack.lightfield import decode, perspective_views
 from plenoptrack.locate import LocateParams, locate
 from plenoptrack.runtime import retain_freed_memory
 from plenoptrack.simulate import SphereField, random_spheres, small_camera
 
 RIGS = ("hex-rot2", "hex-rot0.8", "rect-M0.35")
+#: What is kept of each frame, in order.
+FRAME_FIGURES = ("matched_in_field", "in_field", "matched_resolvable", "resolvable",
+                 "ghosts", "mean_z_dz", "sigma_z_dz")
 
 
 def make_rig(name: str):
@@ -83,20 +93,30 @@ def run(name: str, counts: list[int]) -> dict:
             in_field = visible_views(truth, rig.calibration.model, views,
                                      magnification=mag) >= 10
             for cen, rr in rows.items():
+                params = LocateParams(centroid=cen)
                 r = locate(img, rig.grid, rig.calibration, background=rig.white,
-                           params=LocateParams(centroid=cen))
+                           params=params)
+                # ... and of those, the spheres whose image is clear of every other
+                # sphere's in at least min_views views (resolvable by any per-view
+                # segmentation; bench_locate_scaling.py reports the same)
+                resolvable = in_field & (clean_views(
+                    truth, rig.calibration.model, views.uv_mm, magnification=mag)
+                    >= params.with_optics(cam).min_views)
                 s_in = score_particles(r.particles, truth[in_field].reset_index(drop=True))
+                s_res = score_particles(r.particles,
+                                        truth[resolvable].reset_index(drop=True))
                 s = score_particles(r.particles, truth)
-                rr.append((s_in.n_matched, int(in_field.sum()), s.ghosts,
+                rr.append((s_in.n_matched, int(in_field.sum()), s_res.n_matched,
+                           int(resolvable.sum()), s.ghosts,
                            s.summary["mean_dz_mm"] / dz, s.summary["sigma_z_mm"] / dz))
         for cen, rr in rows.items():
             a = np.array(rr, dtype=float)
             print(f"[{n} spheres, {cen}] in-field yield {a[:, 0].sum():.0f}/{a[:, 1].sum():.0f}"
-                  f" = {a[:, 0].sum() / a[:, 1].sum():.3f}, ghosts {a[:, 2].mean():.3f}, "
-                  f"mean z {np.nanmean(a[:, 3]):+.4f} dz, sigma z {np.nanmean(a[:, 4]):.4f} dz")
+                  f" = {a[:, 0].sum() / a[:, 1].sum():.3f} (resolvable "
+                  f"{a[:, 2].sum():.0f}/{a[:, 3].sum():.0f}), ghosts {a[:, 4].mean():.3f}, "
+                  f"mean z {np.nanmean(a[:, 5]):+.4f} dz, sigma z {np.nanmean(a[:, 6]):.4f} dz")
             fig["cases"].append({"n": n, "centroid": cen, "frames": [
-                dict(zip(("matched_in_field", "in_field", "ghosts", "mean_z_dz", "sigma_z_dz"),
-                         f, strict=True)) for f in rr]})
+                dict(zip(FRAME_FIGURES, f, strict=True)) for f in rr]})
     return fig
 
 
@@ -122,13 +142,12 @@ def _save(figs: list[dict], rigs: list[str], counts: list[int]) -> None:
     rows = []
     for f in figs:
         for c in f["cases"]:
-            a = np.array([[r[k] for k in ("matched_in_field", "in_field", "ghosts",
-                                          "mean_z_dz", "sigma_z_dz")] for r in c["frames"]],
-                         dtype=float)
+            a = np.array([[r[k] for k in FRAME_FIGURES] for r in c["frames"]], dtype=float)
             rows.append([f["rig"], c["n"], c["centroid"], len(a), int(a[:, 0].sum()),
                          int(a[:, 1].sum()), sig(a[:, 0].sum() / a[:, 1].sum()),
-                         sig(a[:, 2].mean()), sig(np.nanmean(a[:, 3]), 2),
-                         sig(np.nanmean(a[:, 4]))])
+                         int(a[:, 3].sum()), sig(a[:, 2].sum() / max(a[:, 3].sum(), 1)),
+                         sig(a[:, 4].mean()), sig(np.nanmean(a[:, 5]), 2),
+                         sig(np.nanmean(a[:, 6]))])
     out = save("locate_rigs",
                variant=variant(None if set(rigs) == set(RIGS) else "-".join(rigs),
                                None if list(counts) == [12, 25]
@@ -136,10 +155,13 @@ def _save(figs: list[dict], rigs: list[str], counts: list[int]) -> None:
                title="Particle location on other rigs (800 x 600 px)",
                script="benchmarks/bench_locate_rigs.py",
                tables=[table("Yield over the spheres in the field (>= 10 views hold the whole "
-                             "image), ghosts, mean and sigma z over the frames",
+                             "image) and over those of them that are resolvable (clear of "
+                             "every other sphere's image in >= min_views views), ghosts, "
+                             "mean and sigma z over the frames",
                              ["rig", "spheres", "centroid", "frames", "found_in_field",
-                              "in_field", "yield_in_field", "ghosts", "mean_z_dz",
-                              "sigma_z_dz"], rows)],
+                              "in_field", "yield_in_field", "resolvable",
+                              "yield_resolvable", "ghosts", "mean_z_dz", "sigma_z_dz"],
+                             rows)],
                notes=["rigs: " + "; ".join(
                    f"{f['rig']} M {f['magnification']}, dz {f['dz_mm']:.2f} mm, spheres "
                    f"|z| <= {f['z_max_mm']:.0f} mm (calibrated in {f['calibration_s']:.0f} s)"
