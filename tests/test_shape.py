@@ -163,3 +163,34 @@ def test_empty_unmeasurable_and_bad_input(spheres):
         shape.measure_shapes(views, model, xyz, used, size_mm=-1.0)
     with pytest.raises(PlenoptrackError, match="positions"):
         shape.measure_shapes(views, model, xyz[:, :2], used, size_mm=0.8)
+
+
+def test_particle_beside_a_defocused_neighbour_is_measured():
+    """A 0.32 mm sphere 0.34 and 0.54 mm (in-plane) from two spheres 5 mm deeper, as in a
+    dense frame of an M = -0.8 rig: the pixels nearer to the neighbours are cut off the
+    particle's patch, and its background is taken from what is left. The neighbours'
+    defocused shadows, counted as background, had made the noise look as deep as the
+    particle: its size came out NaN. Located and measured as a user's frame is
+    (locate_views); every sphere within half the in-plane resolution."""
+    from plenoptrack.locate import LocateParams, locate_views
+
+    mag = -0.8
+    cam = small_camera(width_px=800, height_px=600, magnification=mag)
+    grid = ideal_grid(cam)
+    white = render(cam, White(), noise=False, rays_per_pixel=16).image
+    model = ThinLensModel(ThinLens(105.0, mag), np.zeros(3), np.zeros(3),
+                          np.array([[-5.0, 5.0], [-5.0, 5.0], [-6.0, 6.0]]))
+    table = pd.DataFrame({"x_mm": [0.3, -0.024, 0.791, 0.071, 1.324],
+                          "y_mm": [-0.2, -0.104, -0.418, 0.732, -0.277],
+                          "z_mm": [-3.09, 1.83, 1.98, 0.16, -1.97],
+                          "diameter_mm": [0.324, 0.536, 0.339, 0.335, 0.436]})
+    raw = render(cam, SphereField(table, backlit=True), rays_per_pixel=16, noise=True, seed=3)
+    views = perspective_views(decode(raw.image, grid, white=white))
+    p = locate_views(views, model, params=LocateParams().with_optics(cam)).particles
+    assert len(p) == len(table)
+    near = np.hypot(p["x_mm"].to_numpy()[:, None] - table["x_mm"].to_numpy()[None],
+                    p["y_mm"].to_numpy()[:, None] - table["y_mm"].to_numpy()[None]).argmin(1)
+    assert sorted(near) == list(range(len(table)))
+    err = p["diameter_mm"].to_numpy() - table["diameter_mm"].to_numpy()[near]
+    assert np.isfinite(err).all()
+    assert np.abs(err).max() <= 0.5 * cam.resolution().dx_mm

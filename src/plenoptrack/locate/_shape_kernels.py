@@ -115,9 +115,10 @@ def measure_kernel(patch, foreign, h, dark, contrast, margin, min_sigma, min_con
                     region[rr, cc] = True
                     stack[top] = rr * n + cc
                     top += 1
-    back_px = fin & ~dilate_l1(binary, margin)
+    # the background: away from every region, and no neighbour's
+    back_px = fin & ~foreign & ~dilate_l1(binary, margin)
     if back_px.sum() < 5:
-        back_px = fin & ~binary
+        back_px = fin & ~foreign & ~binary
     if back_px.sum() < 3:
         return 1
     back = flat[back_px.ravel()]

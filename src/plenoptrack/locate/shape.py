@@ -352,10 +352,13 @@ def _measure_one(patch: np.ndarray, h: float, dark: bool, method: str,
         if np.min(np.hypot(rr - k, cc - k)) > max(2.0, 0.25 * k):
             return nan
     region = lab == target
-    # a region no deeper than the background noise is no particle
-    back = fin & ~ndimage.binary_dilation(binary, iterations=CONTRAST_MARGIN_PX)
+    # a region no deeper than the background noise is no particle; the background is
+    # away from every region and no neighbour's (a neighbour's shadow there made the
+    # noise look as deep as the particle)
+    own = fin if foreign is None else fin & ~foreign
+    back = own & ~ndimage.binary_dilation(binary, iterations=CONTRAST_MARGIN_PX)
     if back.sum() < 5:
-        back = fin & ~binary
+        back = own & ~binary
     if back.sum() < 3:
         return nan
     bg = float(np.median(patch[back]))
