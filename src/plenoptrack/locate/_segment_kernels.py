@@ -241,7 +241,8 @@ def split_kernel(lab, idx, view, bbox, h, min_piece, start, piece, count):  # pr
     below ``min_piece`` px, else they stay apart (the meeting pixel joins the neighbour
     of the largest distance). Writes the piece number (1..k) of every pixel of region
     ``q`` into its bounding-box window of the flat ``piece`` (row-major, from
-    ``start[q]``; 0 outside the region) and ``k`` into ``count[q]``."""
+    ``start[q]``; the window's other pixels are left as they are) and ``k`` into
+    ``count[q]``."""
     n_v, n_r, n_c = lab.shape
     for q in prange(len(idx)):
         i = idx[q]
@@ -335,8 +336,6 @@ def split_kernel(lab, idx, view, bbox, h, min_piece, start, piece, count):  # pr
         cnt = 0
         lab_of = np.zeros(npx, dtype=np.int64)
         s0 = start[q]
-        for k in range(npx):
-            piece[s0 + k] = 0
         for k in range(nf):
             p = fg[k]
             root = find_root(parent, p)

@@ -589,7 +589,7 @@ def _split_merged(lab: np.ndarray, reg: RegionTable, sig: np.ndarray,
     bb = reg.bbox[cand]
     size = (bb[:, 2] - bb[:, 0] + 1) * (bb[:, 3] - bb[:, 1] + 1)
     start = np.concatenate([[0], np.cumsum(size)[:-1]]).astype(np.int64)
-    piece = np.empty(int(size.sum()), dtype=np.int32)
+    piece = np.zeros(int(size.sum()), dtype=np.int32)
     count = np.zeros(len(cand), dtype=np.int64)
     kernels.split_kernel(lab, cand.astype(np.int64), reg.view, reg.bbox, float(SPLIT_H_PX),
                          int(min_area_px), start, piece, count)
