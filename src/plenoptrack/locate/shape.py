@@ -35,8 +35,10 @@ misses the region). Two area estimators:
     bilinear reads, averaging over views) is a normalised linear filter, which preserves
     ``sum(c)``. So ``A = h**2 * sum(1 - I / I_bg)`` over a neighbourhood of the region is
     the shadow area independent of blur. ``I_bg`` is the median of the background pixels of
-    the patch. For bright particles (``dark=False``) the full-contrast level is the
-    brightest pixel of the region, which is exact only for particles that keep a plateau.
+    the patch (away from every thresholded region, and not nearer to a neighbouring
+    particle than to this one: see ``max_dz_mm`` of :func:`measure_shapes`). For bright
+    particles (``dark=False``) the full-contrast level is the brightest pixel of the
+    region, which is exact only for particles that keep a plateau.
 
 The major and minor axes, eccentricity and orientation come from the region's second
 moments; with ``"contrast"`` the axes are rescaled by a common factor so that
