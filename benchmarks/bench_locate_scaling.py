@@ -312,6 +312,10 @@ def run_case(case: Case, grid, cal, wf, reps: int, params: LocateParams) -> dict
         "sigma_z_mm": s.summary["sigma_z_mm"],
         "sigma_z_dz": s.summary["sigma_z_mm"] / dz,
         "n_dz_outliers": int((np.abs(s.errors["dz_mm"].to_numpy()) > 0.3 * dz).sum()),
+        # in-plane size: mean absolute diameter error of the matched particles (those
+        # measured), dx; particles whose size could not be measured
+        "diameter_mae_dx": s.summary["mae_diameter_mm"] / cam.resolution().dx_mm,
+        "n_diameter_nan": int(r.particles["diameter_mm"].isna().sum()),
         "warnings": list(info.warnings),
     }
 
@@ -400,7 +404,9 @@ def _print(row: dict) -> None:
           f"{row['yield']:.3f} (in field {row['yield_in_field']:.3f}, in field and depth "
           f"limits {row['yield_in_range']:.3f}, resolvable {row['yield_resolvable']:.3f} of "
           f"{row['n_resolvable']}), ghosts "
-          f"{row['ghosts']:.3f}, sigma z {row['sigma_z_dz']:.3f} dz", flush=True)
+          f"{row['ghosts']:.3f}, sigma z {row['sigma_z_dz']:.3f} dz; diameter MAE "
+          f"{row['diameter_mae_dx']:.2f} dx ({row['n_diameter_nan']} not measured)",
+          flush=True)
 
 
 def _warm(case: Case, grid, cal, wf, params: LocateParams) -> None:
@@ -543,7 +549,8 @@ def _save(rows: list[dict], rigs: dict, a, maxrss: float, probe: list[float]) ->
                                  rnd(r["yield_in_range"], 3), r["n_resolvable"],
                                  rnd(r["yield_resolvable"], 3), rnd(r["ghosts"], 3),
                                  rnd(r["mean_dz_mm"], 4), rnd(r["sigma_z_mm"], 4),
-                                 rnd(r["sigma_z_dz"], 4), r["n_dz_outliers"]])
+                                 rnd(r["sigma_z_dz"], 4), r["n_dz_outliers"],
+                                 rnd(r["diameter_mae_dx"], 3), r["n_diameter_nan"]])
     lab_cols = ["case", "frame_px", "spheres", "zmax_mm", "diameter_mm"]
     out = save(
         "locate_scaling",
@@ -571,10 +578,13 @@ def _save(rows: list[dict], rigs: dict, a, maxrss: float, probe: list[float]) ->
                       "grown by depth_margin: |z| <= 13.5 mm on the hex and rect rigs, "
                       "10.4 mm on rig1600 / rig6600), and over those of them clear of "
                       "every other sphere's image in >= min_views views (resolvable), "
-                      "ghosts, mean and sigma z (|dz| > 0.3 dz: outliers)",
+                      "ghosts, mean and sigma z (|dz| > 0.3 dz: outliers), diameter MAE "
+                      "of the matched particles (dx) and particles whose size was not "
+                      "measured",
                       ["case", "in_field", "in_range", "found", "yield", "yield_in_field",
                        "yield_in_range", "resolvable", "yield_resolvable", "ghosts",
-                       "mean_dz_mm", "sigma_z_mm", "sigma_z_dz", "dz_outliers"], a_rows)],
+                       "mean_dz_mm", "sigma_z_mm", "sigma_z_dz", "dz_outliers",
+                       "diameter_mae_dx", "diameter_not_measured"], a_rows)],
         notes=[f"rigs: {'; '.join(f'{k}: {v}' for k, v in rigs.items())}; frames cached "
                f"under {SCALING}",
                f"LocateParams changed: {', '.join(a.set) or 'none (defaults)'}",
