@@ -247,10 +247,12 @@ class MicrolensGrid:
             )
         try:
             lenses = d["lenses"]
-            meas = np.array(
-                [[np.nan if x is None else x, np.nan if y is None else y]
-                 for x, y in zip(lenses["x_px"], lenses["y_px"], strict=True)], dtype=float
-            ).reshape(-1, 2)
+            # lenses not measured are null: NaN (numpy converts None to NaN for floats)
+            mx = np.array(lenses["x_px"], dtype=float)
+            my = np.array(lenses["y_px"], dtype=float)
+            if mx.shape != my.shape or mx.ndim != 1:
+                raise ValueError("x_px and y_px must be lists of the same length")
+            meas = np.column_stack([mx, my])
             cam = None if d.get("camera") is None else Camera.from_dict(d["camera"], source)
             grid = cls(
                 layout=d["layout"],
