@@ -160,3 +160,41 @@ def test_deblend_stops_when_disc_counts_keep_failing(monkeypatch):
     out = deblend_regions(seg, views, labels, radii_mm=(0.1, 1.0), max_components=6)
     assert len(labels) == 6 and len(out) == 0
     assert tried == [1, 2, 3, 4]
+
+
+def test_small_single_images_are_no_candidates_small_pairs_are():
+    """Particle images of 1.6-2.2 px radius at random sub-pixel positions: their pixels
+    alone put their polar moment at 1.05-1.3, above the limits meant for larger regions,
+    so that about half were deblending candidates (none of them splits). Held to the
+    floor a digitised disc of their area reaches, none is; two such images overlapping
+    (centres 2.5-3 px apart) still are."""
+    rng = np.random.default_rng(5)
+    singles, pairs = [], []
+    for k in range(48):
+        r0, c0 = 8 + 16 * (k // 8) + rng.uniform(0, 1), 8 + 16 * (k % 8) + rng.uniform(0, 1)
+        singles.append((r0, c0, rng.uniform(1.6, 2.2)))
+    for k in range(12):
+        r0, c0 = 110 + 16 * (k // 6) + rng.uniform(0, 1), 8 + 20 * (k % 6) + rng.uniform(0, 1)
+        rad, d, a = rng.uniform(1.6, 2.2), rng.uniform(2.5, 3.0), rng.uniform(0, np.pi)
+        pairs.append([(r0, c0, rad), (r0 + d * np.sin(a), c0 + d * np.cos(a), rad)])
+    discs = singles + [d for p in pairs for d in p]
+    img = render_discs((140, 130), discs, blur_px=0.6, noise=0.01, seed=2)
+    views = FakeViews(img[None])
+    seg = segment_views(views, mm_per_px=MM_PER_PX, radii_mm=(0.05, 1.0), split_merged=False)
+    cand = deblend_candidates(seg, min_area_px=4)
+    reg = seg.regions
+    rc = np.column_stack([reg.row_binary, reg.col_binary])
+    single_lab = [1 + int(np.argmin(np.hypot(*(rc - (r, c)).T))) for r, c, _ in singles]
+    pair_lab = [1 + int(np.argmin(np.hypot(*(rc - np.mean(p, axis=0)[:2]).T))) for p in pairs]
+    assert len(set(single_lab)) == len(singles) and len(set(pair_lab)) == len(pairs)
+    assert not np.isin(single_lab, cand).any()
+    assert np.isin(pair_lab, cand).all()
+    # without the floor (a region of this size is held to the limits alone), many are
+    from plenoptrack.locate import deblend
+
+    floor = deblend.DIGITISED_POLAR
+    try:
+        deblend.DIGITISED_POLAR = 0.0
+        assert np.isin(single_lab, deblend_candidates(seg, min_area_px=4)).mean() > 0.2
+    finally:
+        deblend.DIGITISED_POLAR = floor

@@ -43,10 +43,17 @@ from plenoptrack._shared.regions import major_axis_angle, principal_moments
 from plenoptrack.locate import _deblend_kernels as kernels
 from plenoptrack.locate.segment import COLUMNS, Segmentation
 
-__all__ = ["RegionUnits", "deblend_candidates", "deblend_regions", "fit_discs",
-           "region_units"]
+__all__ = ["DIGITISED_POLAR", "RegionUnits", "deblend_candidates", "deblend_regions",
+           "fit_discs", "region_units"]
 
 _CHUNK_PIXELS = 1_000_000  # regions fitted together: count x largest box, pixels
+#: A digitised disc of ``A`` pixels has a normalised polar moment of inertia of up to
+#: about ``1 + DIGITISED_POLAR / A`` from its pixels alone: ``(polar - 1) A`` reached 1.7
+#: (99 % below 1.5) on 1,900 segmented discs of radius 1.2-4 px at random sub-pixel
+#: positions, blurred by 0.4-1 px, with noise (1.31 at 2.8 px, 1.105 at 12 px, 1.026 at
+#: 50 px for sharp discs). The shape limits of :func:`deblend_candidates` apply above
+#: that floor.
+DIGITISED_POLAR = 2.0
 #: A region is given no further disc once this many disc counts from three on were
 #: rejected in a row (two discs are always followed by three where they leave more than
 #: the noise: a clump of three that two discs fit badly is found there). Regions that no
@@ -125,7 +132,10 @@ def deblend_candidates(seg: Segmentation, *, min_area_px: int = 8,
     (``benchmarks/bench_locate.py``): most single particle images have a polar moment
     below 1.04 and most regions of two overlapping images above it; of the regions
     between 1.04 and 1.07 almost only the elongated ones split, so the eccentricity
-    test saves work at no loss.
+    test saves work at no loss. Small regions are held to the polar moment their pixels
+    alone give a disc, ``1 + DIGITISED_POLAR / area`` where that is higher (below 50 px):
+    on the rectangular 29 MP benchmark rig (particle images of 1.5-4 px radius) half the
+    candidates were regions of at most 15 px, of which 1.8 % split.
     """
     if seg.regions is None or seg.labels is None:
         return np.zeros(0, dtype=np.int64)
@@ -135,7 +145,9 @@ def deblend_candidates(seg: Segmentation, *, min_area_px: int = 8,
     polar, ecc = u.shape()
     # an eccentricity needs an extent: a one-pixel unit is a candidate by its polar moment
     elongated = ecc >= min_eccentricity  # False where NaN
-    shape = (polar >= polar_any) | ((polar >= min_polar) & elongated)
+    floor = 1.0 + DIGITISED_POLAR / np.maximum(area, 1)
+    shape = ((polar >= np.maximum(polar_any, floor))
+             | ((polar >= np.maximum(min_polar, floor)) & elongated))
     ok = own & (area >= min_area_px) & (area <= max_area_px)
     ok &= shape | (u.n_pieces > 1)
     return np.flatnonzero(ok) + 1
