@@ -162,12 +162,14 @@ def test_deblend_stops_when_disc_counts_keep_failing(monkeypatch):
     assert tried == [1, 2, 3, 4]
 
 
-def test_small_single_images_are_no_candidates_small_pairs_are():
+def test_small_single_images_are_no_candidates_small_pairs_are(monkeypatch):
     """Particle images of 1.6-2.2 px radius at random sub-pixel positions: their pixels
     alone put their polar moment at 1.05-1.3, above the limits meant for larger regions,
-    so that about half were deblending candidates (none of them splits). Held to the
+    so that 19 of these 48 were deblending candidates (none of them splits). Held to the
     floor a digitised disc of their area reaches, none is; two such images overlapping
     (centres 2.5-3 px apart) still are."""
+    from plenoptrack.locate import deblend
+
     rng = np.random.default_rng(5)
     singles, pairs = [], []
     for k in range(48):
@@ -189,12 +191,6 @@ def test_small_single_images_are_no_candidates_small_pairs_are():
     assert len(set(single_lab)) == len(singles) and len(set(pair_lab)) == len(pairs)
     assert not np.isin(single_lab, cand).any()
     assert np.isin(pair_lab, cand).all()
-    # without the floor (a region of this size is held to the limits alone), many are
-    from plenoptrack.locate import deblend
-
-    floor = deblend.DIGITISED_POLAR
-    try:
-        deblend.DIGITISED_POLAR = 0.0
-        assert np.isin(single_lab, deblend_candidates(seg, min_area_px=4)).mean() > 0.2
-    finally:
-        deblend.DIGITISED_POLAR = floor
+    # without the floor (a region of this size held to the limits alone), many are
+    monkeypatch.setattr(deblend, "DIGITISED_POLAR", 0.0)
+    assert np.isin(single_lab, deblend_candidates(seg, min_area_px=4)).sum() >= 15
