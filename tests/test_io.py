@@ -22,6 +22,21 @@ def test_integer_tiffs_read_as_counts(tmp_path, dtype, vmax):
     np.testing.assert_array_equal(out, arr.astype(np.float32))
 
 
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+def test_keep_counts_returns_integer_images_as_stored(tmp_path, dtype):
+    """``keep_counts``: 8- and 16-bit frames as stored (for the decoding to sample without
+    a float copy), other types float32 as without it."""
+    arr = np.random.default_rng(1).integers(0, np.iinfo(dtype).max, (9, 11)).astype(dtype)
+    tifffile.imwrite(tmp_path / "a.tif", arr)
+    out = read_image(tmp_path / "a.tif", keep_counts=True)
+    assert out.dtype == dtype and out.flags.c_contiguous
+    np.testing.assert_array_equal(out, arr)
+    tifffile.imwrite(tmp_path / "f.tif", arr.astype(np.float32))
+    assert read_image(tmp_path / "f.tif", keep_counts=True).dtype == np.float32
+    tifffile.imwrite(tmp_path / "i.tif", arr.astype(np.int32))
+    assert read_image(tmp_path / "i.tif", keep_counts=True).dtype == np.float32
+
+
 def test_png_8_and_16_bit(tmp_path):
     a8 = np.random.default_rng(0).integers(0, 255, (9, 7), dtype=np.uint8)
     Image.fromarray(a8).save(tmp_path / "a.png")

@@ -208,6 +208,26 @@ def test_white_normalisation_flat_dim_samples_invalid_dark_subtracted(grid):
                                                                   [[0, 0]])[0], rtol=1e-5)
 
 
+@pytest.mark.parametrize("dtype", [np.uint16, np.uint8])
+def test_integer_counts_decode_as_their_float_copy(grid, dtype):
+    """A 16- or 8-bit frame and white image decoded as stored (as ``locate`` reads them,
+    ``read_image(keep_counts=True)``) give exactly the light field of their float32
+    copies, with and without a dark frame."""
+    k, x, y, dx, dy = disc_pixels(grid, 4.67)
+    top = np.iinfo(dtype).max
+    rng = np.random.default_rng(3)
+    white = np.zeros(grid.image_shape, dtype)
+    white[y, x] = (0.8 * top * (1 - 0.5 * (dx ** 2 + dy ** 2) / 4.67 ** 2)).astype(dtype)
+    raw = (white * rng.uniform(0.2, 1.0, white.shape)).astype(dtype)
+    dark = np.full(grid.image_shape, 3, dtype)
+    for kw in ({}, {"dark": dark}):
+        a = decode(raw, grid, white=white, **kw).samples
+        b = decode(raw.astype(np.float32), grid, white=white.astype(np.float32),
+                   **{q: v.astype(np.float32) for q, v in kw.items()}).samples
+        np.testing.assert_array_equal(a, b)
+        assert np.isfinite(a).mean() > 0.5
+
+
 def test_decode_refuses_wrong_size_and_needs_camera_for_mm(grid, tmp_path):
     bad = np.zeros((grid.image_shape[0], grid.image_shape[1] + 2), np.float32)
     with pytest.raises(PlenoptrackError, match=r"frame\.tif: image is 482x360 px"):

@@ -96,6 +96,7 @@ def _table() -> dict[str, list[tuple[Any, ...]]]:
     from numba import types as t
 
     f4, f8, i4, i8, b1 = t.float32, t.float64, t.int32, t.int64, t.boolean
+    u1, u2 = t.uint8, t.uint16
 
     def A(dtype, ndim, layout="C", ro=False):  # noqa: N802 - reads like the numba type
         return t.Array(dtype, ndim, layout, readonly=ro)
@@ -104,6 +105,8 @@ def _table() -> dict[str, list[tuple[Any, ...]]]:
         # locate: decoding, views, segmentation, clustering, deblending, shape
         "plenoptrack.lightfield.decode:_sample_bilinear": [
             (A(f4, 2), A(f8, 1), A(f8, 1), A(f8, 1), A(f8, 1), A(f4, 2)),
+            (A(u2, 2), A(f8, 1), A(f8, 1), A(f8, 1), A(f8, 1), A(f4, 2)),
+            (A(u1, 2), A(f8, 1), A(f8, 1), A(f8, 1), A(f8, 1), A(f4, 2)),
         ],
         "plenoptrack.lightfield.views:_apply_weights": [
             (A(f4, 2), A(i8, 2), A(f8, 2), A(f4, 2)),

@@ -45,17 +45,23 @@ def _to_mono(arr: np.ndarray, path: Path) -> np.ndarray:
     )
 
 
-def read_image(path: str | os.PathLike) -> np.ndarray:
+def read_image(path: str | os.PathLike, *, keep_counts: bool = False) -> np.ndarray:
     """Read a monochrome image as raw counts.
 
     Parameters
     ----------
     path : str or PathLike
         TIFF (8/12/16/32-bit integer or float), PNG, BMP, JPEG or ``.npy`` file.
+    keep_counts : bool
+        Return 8- and 16-bit unsigned integer images as they are stored (uint8 /
+        uint16) instead of converting them to float32: the light-field decoding samples
+        them directly (:func:`plenoptrack.lightfield.decode.sample_image`), with no
+        float copy of the frame (a 29 MP 16-bit frame: 58 MB instead of 116 MB more).
+        Other pixel types are float32 either way.
 
     Returns
     -------
-    image : ndarray of float32, shape (H, W)
+    image : ndarray of float32 (or uint8 / uint16 with ``keep_counts``), shape (H, W)
         Counts, indexed ``[y_px, x_px]`` (row, column). Colour images are converted
         to grey with a warning.
 
@@ -111,6 +117,8 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
         arr = _to_mono(arr, path)
     if arr.size == 0 or min(arr.shape) < 2:
         raise PlenoptrackError(f"image is empty (shape {arr.shape})", path)
+    if keep_counts and arr.dtype in (np.uint8, np.uint16):
+        return np.ascontiguousarray(arr)
     out = arr.astype(np.float32, copy=False)
     if arr.dtype.kind == "f" and not np.isfinite(out).all():
         n_bad = int((~np.isfinite(out)).sum())

@@ -231,7 +231,7 @@ def load_rig(inputs: BatchInputs, *, decode_background: bool = True) -> Rig:
         grid.check_image(dark, inputs.dark)
     bg = None
     if inputs.background is not None:
-        bg = read_image(inputs.background)
+        bg = read_image(inputs.background, keep_counts=True)
         grid.check_image(bg, inputs.background)
         if decode_background:
             bg = decode_white(bg, grid, samples1d=params.samples1d, dark=dark,

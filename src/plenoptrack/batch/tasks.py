@@ -138,7 +138,7 @@ def locate_chunk(rig: Rig, spec: ChunkSpec, worker: str = ""
     for frame, file, path in spec.frames:
         t0, c0 = time.perf_counter(), time.process_time()
         try:
-            img = read_image(path)
+            img = read_image(path, keep_counts=True)
             t1 = time.perf_counter()
             particles, info = rig.locate(img, path)
         except ParameterError as exc:

@@ -199,11 +199,11 @@ def _frame_inputs(raw: Path, mla: Path, calibration: Path, camera: Path | None,
     from plenoptrack.io import read_image
 
     inp = load_inputs(mla, camera=camera, calibration=calibration)
-    img = read_image(raw)
+    img = read_image(raw, keep_counts=True)
     inp.grid.check_image(img, raw)
     bg = dk = None
     if background is not None:
-        bg = read_image(background)
+        bg = read_image(background, keep_counts=True)
         inp.grid.check_image(bg, background)
     if dark is not None:
         dk = read_image(dark)

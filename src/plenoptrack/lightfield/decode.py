@@ -88,7 +88,9 @@ def sample_image(image: np.ndarray, centres_px: np.ndarray,
     Parameters
     ----------
     image : ndarray, shape (H, W)
-        Sensor image indexed ``[y_px, x_px]``.
+        Sensor image indexed ``[y_px, x_px]``; uint8 and uint16 counts are sampled as
+        they are (the same samples as their float32 copy, without making it), any other
+        type as float32.
     centres_px : ndarray, shape (n_lenses, 2)
         ``(x_px, y_px)`` micro-image centres.
     offsets_px : ndarray, shape (n_views, 2)
@@ -99,7 +101,9 @@ def sample_image(image: np.ndarray, centres_px: np.ndarray,
     samples : ndarray of float32, shape (n_views, n_lenses)
         NaN where the sample point falls off the sensor.
     """
-    img = np.ascontiguousarray(image, dtype=np.float32)
+    image = np.asarray(image)
+    img = (np.ascontiguousarray(image) if image.dtype in (np.uint8, np.uint16)
+           else np.ascontiguousarray(image, dtype=np.float32))
     c = np.asarray(centres_px, dtype=np.float64).reshape(-1, 2)
     o = np.asarray(offsets_px, dtype=np.float64).reshape(-1, 2)
     out = np.empty((len(o), len(c)), dtype=np.float32)
