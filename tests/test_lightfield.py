@@ -212,7 +212,7 @@ def test_white_normalisation_flat_dim_samples_invalid_dark_subtracted(grid):
 def test_integer_counts_decode_as_their_float_copy(grid, dtype):
     """A 16- or 8-bit frame and white image decoded as stored (as ``locate`` reads them,
     ``read_image(keep_counts=True)``) give exactly the light field of their float32
-    copies, with and without a dark frame."""
+    copies, with and without a dark frame, and the frame is not copied to float."""
     k, x, y, dx, dy = disc_pixels(grid, 4.67)
     top = np.iinfo(dtype).max
     rng = np.random.default_rng(3)
@@ -226,6 +226,20 @@ def test_integer_counts_decode_as_their_float_copy(grid, dtype):
                    **{q: v.astype(np.float32) for q, v in kw.items()}).samples
         np.testing.assert_array_equal(a, b)
         assert np.isfinite(a).mean() > 0.5
+    # ... and sampled as stored: no float copy of the frame is made (an int32 frame is
+    # converted, as any other type)
+    import tracemalloc
+
+    one = np.zeros((1, 2))
+    for img, copies in ((raw, False), (raw.astype(np.int32), True)):
+        sample_image(img, grid.centres_px, one)
+        tracemalloc.start()
+        try:
+            sample_image(img, grid.centres_px, one)
+            peak = tracemalloc.get_traced_memory()[1]
+        finally:
+            tracemalloc.stop()
+        assert (peak >= 4 * img.size) == copies, (img.dtype, peak)
 
 
 def test_decode_refuses_wrong_size_and_needs_camera_for_mm(grid, tmp_path):
