@@ -117,3 +117,25 @@ def test_tables_and_tiffs(tmp_path):
     np.testing.assert_array_equal(tifffile.imread(tmp_path / "s.tif"), stack)
     with pytest.raises(PlenoptrackError, match="output folder does not exist"):
         write_table(tmp_path / "nope" / "t.csv", df)
+
+
+@pytest.mark.parametrize("kind", ["plain", "compressed", "big-endian", "npy"])
+def test_mapped_and_decoded_files_give_the_same_pixels(tmp_path, kind):
+    """Plain files are mapped copy-on-write (writing to the image leaves the file as it
+    was); compressed and big-endian ones are decoded; all give the stored values in
+    native byte order."""
+    img = np.random.default_rng(3).random((40, 60)).astype(np.float32) * 1000
+    path = tmp_path / ("f.npy" if kind == "npy" else "f.tif")
+    if kind == "npy":
+        np.save(path, img)
+    else:
+        tifffile.imwrite(path, img, compression="zlib" if kind == "compressed" else None,
+                         byteorder=">" if kind == "big-endian" else "<")
+    before = path.read_bytes()
+    out = read_image(path)
+    assert out.dtype == np.float32 and out.dtype.isnative and out.flags.writeable
+    np.testing.assert_array_equal(out, img)
+    assert isinstance(out.base, np.memmap) == (kind in ("plain", "npy"))
+    out[:] = -1.0  # a mapped image is private to this process
+    assert path.read_bytes() == before
+    np.testing.assert_array_equal(read_image(path), img)

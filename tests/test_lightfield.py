@@ -290,6 +290,48 @@ def test_views_exact_for_linear_light_field(layout, second):
     assert (np.isnan(v.images[0]) == ~Resampler.for_grid(g).inside).all()
 
 
+@pytest.mark.parametrize("layout, second", [("hexagonal", 60), ("hexagonal", 120),
+                                            ("rectangular", 90)])
+def test_resampler_weights_interpolate_in_the_lattice_cell(layout, second):
+    """Each view pixel's weights are those of its lattice cell (barycentric in the
+    hexagonal triangle, bilinear in the rectangle): the weighted vertex indices are the
+    pixel's fractional lattice coordinates, the weights are non-negative and sum to 1,
+    the vertices lie in the cell; bilinear weights also reproduce i * j. A pixel is
+    outside exactly where a vertex it needs has no lens."""
+    cam = small_camera(width_px=300, height_px=240, layout=layout, rotation_deg=2.5)
+    g = lattice_grid(cam, second_angle_deg=second, origin_shift_px=(0.3, -0.2))
+    keep = np.random.default_rng(4).random(g.n_lenses) > 0.03  # a few lenses missing
+    g = MicrolensGrid(layout=g.layout, image_shape=g.image_shape, origin_px=g.origin_px,
+                      basis_px=g.basis_px, indices=g.indices[keep],
+                      measured_px=g.measured_px[keep], brightness=g.brightness[keep],
+                      camera=g.camera)
+    rs = Resampler.for_grid(g, step_px=g.pitch_px / 3.1)
+    rows, cols = np.divmod(np.arange(rs.idx.shape[0]), rs.shape[1])
+    pts = np.stack([rs.x0_px + cols * rs.step_px, rs.y0_px + rows * rs.step_px], axis=1)
+    fij = g.fractional_indices(pts)
+    ok = rs.idx[:, 0] >= 0
+    assert 0.5 < ok.mean() < 1.0
+    vij = g.indices[rs.idx[ok]].astype(float)  # (n, K, 2) lattice indices of the vertices
+    w = rs.weights[ok]
+    assert (w >= 0).all()
+    np.testing.assert_allclose(w.sum(axis=1), 1.0, atol=1e-12)
+    np.testing.assert_allclose((w[..., None] * vij).sum(axis=1), fij[ok], atol=1e-9)
+    base = np.floor(fij[ok] + 1e-9)
+    used = w > 0
+    assert (np.abs(vij - base[:, None, :] - 0.5)[used] <= 0.5 + 1e-9).all()
+    if layout == "rectangular":
+        np.testing.assert_allclose((w * vij[..., 0] * vij[..., 1]).sum(axis=1),
+                                   fij[ok, 0] * fij[ok, 1], atol=1e-6)
+    # outside: some corner of the pixel's cell has no lens (and every pixel whose four
+    # corners are all lenses is inside)
+    present = {tuple(ij) for ij in g.indices.tolist()}
+    corners = np.floor(fij + 1e-9).astype(int)[:, None, :] + np.array([[0, 0], [1, 0],
+                                                                       [0, 1], [1, 1]])
+    full = np.array([all(tuple(c) in present for c in cell) for cell in corners.tolist()])
+    assert ok[full].all()
+    assert not full[~ok].any()
+
+
 def test_hex_native_and_rect_resampling_consistent(grid):
     """At a view pixel that falls on a lens centre the resampled value is the native
     sample; the sparse matrix equals the fast kernel; weights sum to 1."""

@@ -108,8 +108,11 @@ def _table() -> dict[str, list[tuple[Any, ...]]]:
             (A(u2, 2), A(f8, 1), A(f8, 1), A(f8, 1), A(f8, 1), A(f4, 2)),
             (A(u1, 2), A(f8, 1), A(f8, 1), A(f8, 1), A(f8, 1), A(f4, 2)),
         ],
-        "plenoptrack.lightfield.views:_apply_weights": [
+        "plenoptrack.lightfield._views_kernels:apply_weights": [
             (A(f4, 2), A(i8, 2), A(f8, 2), A(f4, 2)),
+        ],
+        "plenoptrack.lightfield._views_kernels:lattice_weights": [
+            (A(f8, 2), i8, A(i8, 2), i8, i8, A(i8, 2), A(f8, 2)),
         ],
         "plenoptrack.calibration._stack_kernels:object_plane_kernel": [
             (A(f4, 3), A(f8, 1), A(f8, 3), A(f8, 3), f8, f8, A(f4, 2)),

@@ -26,30 +26,18 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from numba import njit, prange
 
 from plenoptrack.camera import Camera
 from plenoptrack.errors import PlenoptrackError
+from plenoptrack.lightfield._views_kernels import (
+    HEX_60,
+    HEX_120,
+    RECTANGULAR,
+    apply_weights,
+    lattice_weights,
+)
 from plenoptrack.lightfield.decode import LightField, ViewGeometry, grid_with_camera
 from plenoptrack.mla.grid import MicrolensGrid
-
-
-@njit(parallel=True, cache=True)
-def _apply_weights(samples, idx, w, out):  # pragma: no cover - numba
-    """out[m, p] = sum_q w[p, q] samples[m, idx[p, q]]; NaN where idx[p, 0] < 0."""
-    n_v = samples.shape[0]
-    n_out, kk = idx.shape
-    for m in prange(n_v):
-        for p in range(n_out):
-            if idx[p, 0] < 0:
-                out[m, p] = np.nan
-                continue
-            acc = 0.0
-            for q in range(kk):
-                wq = w[p, q]
-                if wq != 0.0:
-                    acc += wq * samples[m, idx[p, q]]
-            out[m, p] = acc
 
 
 def default_step_px(grid: MicrolensGrid) -> float:
@@ -109,51 +97,20 @@ class Resampler:
         pts[..., 0] = xs[None, :]
         pts[..., 1] = ys[:, None]
         fij = grid.fractional_indices(pts.reshape(-1, 2))
-        # snap values within 1e-9 of an integer (pixels exactly on a lens)
-        rnd = np.round(fij)
-        fij = np.where(np.abs(fij - rnd) < 1e-9, rnd, fij)
-        base = np.floor(fij).astype(np.int64)
-        a = fij[:, 0] - base[:, 0]
-        b = fij[:, 1] - base[:, 1]
         if grid.layout == "hexagonal":
             a1, a2 = grid.basis_px
-            if np.linalg.norm(a1 - a2) <= np.linalg.norm(a1 + a2):
-                # 60 degrees between a1 and a2: the short diagonal joins (1,0) and (0,1)
-                upper = a + b > 1.0
-                di = np.where(upper[:, None], [[1, 1, 0]], [[0, 1, 0]])
-                dj = np.where(upper[:, None], [[1, 0, 1]], [[0, 0, 1]])
-                w = np.where(upper[:, None],
-                             np.stack([a + b - 1.0, 1.0 - b, 1.0 - a], axis=1),
-                             np.stack([1.0 - a - b, a, b], axis=1))
-            else:
-                # 120 degrees: the short diagonal joins (0,0) and (1,1)
-                lower = a >= b
-                di = np.where(lower[:, None], [[0, 1, 1]], [[0, 0, 1]])
-                dj = np.where(lower[:, None], [[0, 0, 1]], [[0, 1, 1]])
-                w = np.where(lower[:, None], np.stack([1.0 - a, a - b, b], axis=1),
-                             np.stack([1.0 - b, b - a, a], axis=1))
+            cell = HEX_60 if np.linalg.norm(a1 - a2) <= np.linalg.norm(a1 + a2) else HEX_120
         else:
-            di = np.broadcast_to(np.array([[0, 1, 0, 1]]), (len(a), 4))
-            dj = np.broadcast_to(np.array([[0, 0, 1, 1]]), (len(a), 4))
-            w = np.stack([(1 - a) * (1 - b), a * (1 - b), (1 - a) * b, a * b], axis=1)
-        vi = base[:, 0:1] + di
-        vj = base[:, 1:2] + dj
+            cell = RECTANGULAR
         ij = grid.indices
         ilo, jlo = ij.min(axis=0)
         ni, nj = ij.max(axis=0) - ij.min(axis=0) + 1
         table = np.full((nj + 2, ni + 2), -1, dtype=np.int64)  # 1-cell border of -1
         table[ij[:, 1] - jlo + 1, ij[:, 0] - ilo + 1] = np.arange(len(ij))
-        ti = np.clip(vi - ilo + 1, 0, ni + 1)
-        tj = np.clip(vj - jlo + 1, 0, nj + 1)
-        idx = table[tj, ti]
-        needed = w > 1e-12
-        ok = np.all((idx >= 0) | ~needed, axis=1)
-        # vertices of zero weight that are missing: point them at a present vertex
-        first = np.take_along_axis(idx, np.argmax(idx >= 0, axis=1)[:, None], axis=1)
-        idx = np.where(idx >= 0, idx, first)
-        w = np.where(needed, w, 0.0)
-        idx[~ok] = -1
-        w[~ok] = 0.0
+        k = 4 if cell == RECTANGULAR else 3
+        idx = np.empty((len(fij), k), dtype=np.int64)
+        w = np.empty((len(fij), k))
+        lattice_weights(np.ascontiguousarray(fij), cell, table, int(ilo), int(jlo), idx, w)
         return cls(idx=np.ascontiguousarray(idx), weights=np.ascontiguousarray(w),
                    shape=(n_rows, n_cols), x0_px=float(lo[0]), y0_px=float(lo[1]),
                    step_px=step, n_lenses=grid.n_lenses)
@@ -187,7 +144,7 @@ class Resampler:
             raise PlenoptrackError(f"samples have {s.shape[1]} lenses, the resampler was "
                                    f"built for {self.n_lenses}")
         out = np.empty((s.shape[0], self.shape[0] * self.shape[1]), dtype=np.float32)
-        _apply_weights(s, self.idx, self.weights, out)
+        apply_weights(s, self.idx, self.weights, out)
         return out.reshape(s.shape[0], *self.shape)
 
 
