@@ -1,7 +1,8 @@
 """Reading and validating images, and writing outputs atomically.
 
 Images are returned as 2-D ``float32`` arrays of raw counts, indexed ``[row, column]``
-(``y_px``, ``x_px``). Every reader error is a :class:`~plenoptrack.errors.PlenoptrackError`
+(``y_px``, ``x_px``); uncompressed files are memory-mapped copy-on-write, not copied
+(:func:`read_image`). Every reader error is a :class:`~plenoptrack.errors.PlenoptrackError`
 naming the file. Every writer writes to a temporary file in the destination folder and
 renames it into place, so a failure never leaves a half-written output behind and never
 destroys an existing file.
