@@ -139,3 +139,22 @@ def test_mapped_and_decoded_files_give_the_same_pixels(tmp_path, kind):
     out[:] = -1.0  # a mapped image is private to this process
     assert path.read_bytes() == before
     np.testing.assert_array_equal(read_image(path), img)
+
+
+def test_files_that_cannot_be_mapped_are_decoded(tmp_path, monkeypatch):
+    """A file system that refuses memory maps (some network and FUSE mounts): the file is
+    decoded into memory instead."""
+    img = np.arange(48, dtype=np.float32).reshape(6, 8)
+    tifffile.imwrite(tmp_path / "f.tif", img)
+    np.save(tmp_path / "f.npy", img)
+
+    def refuse(*args, **kwargs):
+        raise OSError(19, "No such device")
+
+    mapped = np.memmap
+    monkeypatch.setattr(tifffile, "memmap", refuse)
+    monkeypatch.setattr(np, "memmap", refuse)
+    for name in ("f.tif", "f.npy"):
+        out = read_image(tmp_path / name)
+        np.testing.assert_array_equal(out, img)
+        assert not isinstance(out.base, mapped)

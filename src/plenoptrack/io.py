@@ -99,12 +99,15 @@ def read_image(path: str | os.PathLike, *, keep_counts: bool = False) -> np.ndar
             try:
                 try:
                     arr = tifffile.memmap(path, mode="c")
-                except ValueError:  # compressed, tiled, packed bits, ...: decode it
-                    arr = tifffile.imread(path)
+                except (ValueError, OSError):  # compressed, tiled, packed bits, or a
+                    arr = tifffile.imread(path)  # file system that cannot map: decode it
             finally:
                 log.setLevel(level)
         elif suffix == ".npy":
-            arr = np.load(path, mmap_mode="c", allow_pickle=False)
+            try:
+                arr = np.load(path, mmap_mode="c", allow_pickle=False)
+            except OSError:  # a file system that cannot map
+                arr = np.load(path, allow_pickle=False)
         else:
             from PIL import Image
 
