@@ -126,6 +126,46 @@ def test_deblend_splits_merged_regions_only(scene):
             assert set(got["n_components"].to_numpy()[k]) == {len(g)}
 
 
+def test_deblend_continues_from_given_discs(scene, monkeypatch):
+    """``start``: the regions' discs of an earlier fit are refined and only more discs are
+    tried (no fit of fewer discs is made). Started from two of the three discs of each
+    view's triple, the third is found again and all three sit at their true centres;
+    started from their two discs, the pairs stay two. A start with as many discs as
+    allowed is refused."""
+    import plenoptrack.locate.deblend as deblend
+
+    views, truth = scene
+    seg = segment_views(views, mm_per_px=MM_PER_PX, split_merged=True, radii_mm=(0.1, 1.0))
+    full = deblend_regions(seg, views, deblend_candidates(seg), radii_mm=(0.1, 1.0))
+    full = full.sort_values(["region"], kind="stable", ignore_index=True)
+    labels, first = np.unique(full["region"].to_numpy(), return_index=True)
+    n = full["n_components"].to_numpy()[first]
+    assert sorted(set(n)) == [2, 3]
+    disc = np.column_stack([full["row"], full["col"], full["radius_mm"] / MM_PER_PX])
+    start = np.stack([disc[f:f + 2].ravel() for f in first])  # two discs of each
+    counts = []
+    fit = deblend.fit_discs
+
+    def counted(rc, x, w, p0, k, **kw):
+        counts.append(k)
+        return fit(rc, x, w, p0, k, **kw)
+
+    monkeypatch.setattr(deblend, "fit_discs", counted)
+    out = deblend_regions(seg, views, labels, radii_mm=(0.1, 1.0), max_components=3,
+                          start=start)
+    assert set(counts) == {2, 3}
+    for m, groups in enumerate(truth):
+        got = out[out["view"] == m]
+        pos = got[["row", "col"]].to_numpy()
+        for g in groups[6:]:
+            g = np.array(g)
+            near = np.hypot(pos[:, None, 0] - g[None, :, 0], pos[:, None, 1] - g[None, :, 1])
+            assert (near.min(axis=0) < 0.3).all(), (m, g, near.min(axis=0))
+            assert set(got["n_components"].to_numpy()[near.argmin(axis=0)]) == {len(g)}
+    with pytest.raises(ValueError, match="start"):
+        deblend_regions(seg, views, labels, max_components=2, start=start)
+
+
 def test_deblend_nothing_to_do(scene):
     """No candidates (or a segmentation without regions) gives an empty table with the
     columns of a particle-image table."""

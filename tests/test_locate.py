@@ -267,6 +267,39 @@ def test_pair_merged_in_every_view_is_split_into_its_two_spheres(rig, resolution
     assert np.abs(s.errors["dz_mm"]).max() > 0.5 * resolution.dz_mm, s.errors
 
 
+def test_pair_hidden_in_a_deblended_group_is_split(rig, resolution, monkeypatch):
+    """A pair on nearly one line of sight (0.22 mm across, 5.3 mm apart in depth) beside a
+    third sphere whose images overlap theirs in every view. Where the deblending gives
+    such a group one disc fewer than it holds (on the 29 MP benchmark frames at other
+    seeds: the second sphere's image mostly inside the first's; forced here by allowing
+    it two discs), the pair is one disc in every view: one particle between the two
+    spheres, 0.45 dz off, and the second sphere missed. Examined through its discs
+    (:mod:`plenoptrack.locate.pairs`), it gives way to the two: all three within 0.25
+    dz."""
+    import plenoptrack.locate.pairs as pairs
+    import plenoptrack.locate.pipeline as pipeline
+
+    rows = [(-0.425, -1.088, 5.127, 0.933), (-0.626, -1.172, -0.2, 0.715),
+            (-0.139, -0.255, 4.056, 0.726)]
+    truth = pd.DataFrame(rows, columns=["x_mm", "y_mm", "z_mm", "diameter_mm"])
+    img = rig.render(SphereField(truth), rays_per_pixel=16, seed=49).image
+    deblend = pipeline.deblend_regions
+
+    def two_discs(*args, **kwargs):
+        return deblend(*args, **{**kwargs, "max_components": 2})
+
+    monkeypatch.setattr(pipeline, "deblend_regions", two_discs)
+    res = locate(img, rig.grid, rig.calibration, background=rig.white)
+    s = score_particles(res.particles, truth)
+    assert res.info.n_pairs_split >= 1
+    assert s.n_matched == 3 and s.ghosts == 0, (res.particles, s.errors)
+    assert np.abs(s.errors["dz_mm"]).max() <= 0.25 * resolution.dz_mm, s.errors
+    monkeypatch.setattr(pairs, "PAIR_MIN_DISC_FRACTION", 2.0)  # never through the discs
+    res = locate(img, rig.grid, rig.calibration, background=rig.white)
+    s = score_particles(res.particles, truth)
+    assert s.n_matched == 2 and np.abs(s.errors["dz_mm"]).max() > 0.4 * resolution.dz_mm
+
+
 # --------------------------------------------------------------------------- empty scene
 
 

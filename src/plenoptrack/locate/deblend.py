@@ -157,7 +157,8 @@ def deblend_regions(seg: Segmentation, views, labels: np.ndarray, *,
                     radii_mm: tuple[float, float] = (0.01, 2.0), max_components: int = 6,
                     gain: float = 0.3, noise_factor: float = 6.0,
                     min_visible: float = 0.25, min_radius_px: float = 1.0, pad_px: int = 2,
-                    units: RegionUnits | None = None) -> pd.DataFrame:
+                    units: RegionUnits | None = None,
+                    start: np.ndarray | None = None) -> pd.DataFrame:
     """Split merged regions into the particle images they are made of.
 
     Parameters
@@ -199,6 +200,11 @@ def deblend_regions(seg: Segmentation, views, labels: np.ndarray, *,
         Growth of the region's bounding box for the fit, px.
     units : dict, optional
         :func:`region_units` of ``seg``, if already computed.
+    start : ndarray, shape (len(labels), 3 k), optional
+        ``k`` discs of each region to start from, ``row, col, radius`` (view px) per
+        disc (an earlier fit, e.g. the deblending's discs of the region): they are
+        refined and the fits of fewer discs skipped, so that only counts above ``k`` are
+        tried (``max_components`` > ``k``).
 
     Returns
     -------
@@ -215,15 +221,23 @@ def deblend_regions(seg: Segmentation, views, labels: np.ndarray, *,
     if not len(labels) or seg.labels is None or max_components < 2:
         return empty
     units = units if units is not None else region_units(seg)
+    if start is not None:
+        start = np.asarray(start, dtype=np.float64).reshape(len(labels), -1)
+        if start.shape[1] % 3 or start.shape[1] // 3 >= max_components:
+            raise ValueError("start must hold k < max_components discs of 3 parameters")
     # regions of similar size are fitted together (the patches are padded to the largest)
     bb = units.bbox[labels - 1]
     size = (bb[:, 2] - bb[:, 0] + 1 + 2 * pad_px) * (bb[:, 3] - bb[:, 1] + 1 + 2 * pad_px)
-    labels = labels[np.argsort(size, kind="stable")]
-    size = np.sort(size, kind="stable")
+    order = np.argsort(size, kind="stable")
+    labels, size = labels[order], size[order]
+    start = None if start is None else start[order]
     parts = []
+    i0 = 0
     for chunk in _chunks(labels, size, _CHUNK_PIXELS):
+        st = None if start is None else (chunk, start[i0:i0 + len(chunk)])
+        i0 += len(chunk)
         found = _deblend_chunk(seg, units, views, chunk, radii_mm, max_components,
-                               gain, noise_factor, min_visible, min_radius_px, pad_px)
+                               gain, noise_factor, min_visible, min_radius_px, pad_px, st)
         if found is not None:
             parts.append(found)
     if not parts:
@@ -299,7 +313,7 @@ def fit_discs(rc: np.ndarray, x: np.ndarray, w: np.ndarray, p0: np.ndarray, k: i
 
 
 def _deblend_chunk(seg, units, views, labels, radii_mm, max_components, gain, noise_factor,
-                   min_visible, min_radius_px, pad_px) -> pd.DataFrame | None:
+                   min_visible, min_radius_px, pad_px, start=None) -> pd.DataFrame | None:
     labels, data = _gather(seg, units, labels, pad_px)
     if data is None:
         return None
@@ -310,13 +324,33 @@ def _deblend_chunk(seg, units, views, labels, radii_mm, max_components, gain, no
     view = units.view[i]
     n_eff = w.sum(axis=1)
     noise_sse = noise_factor * n_eff * seg.noise[view] ** 2
+    a0 = np.maximum(units.peak[i] - seg.level[view], 1e-6)
+    r_cap = 1.5 * r_lim[1] + 2.0
+    blur0 = np.full(len(i), 0.8)
+    rejected = np.zeros(len(i), dtype=np.int64)  # disc counts rejected in a row
+    if start is not None:
+        # the given discs, refined, are the best model so far; counts above are tried
+        given, sp = start
+        o = np.argsort(given)
+        sp = sp[o[np.searchsorted(given[o], labels)]]  # ``_gather`` keeps a subset
+        k0 = sp.shape[1] // 3
+        p0 = np.zeros((len(i), 4 * k0 + 2))
+        p0[:, 0:4 * k0:4], p0[:, 1:4 * k0:4], p0[:, 2:4 * k0:4] = (sp[:, 0::3], sp[:, 1::3],
+                                                                    sp[:, 2::3])
+        p0[:, 3:4 * k0:4] = 0.8
+        p0[:, 4 * k0] = a0
+        pk, ssek = fit_discs(rc, x, w, p0, k0, r_max_px=r_cap, npx=npx)
+        best_k = np.full(len(i), k0, dtype=np.int64)
+        best_sse = ssek.copy()
+        best_p = {k0: pk}
+        jk = np.arange(len(i))
+        return _more_discs(seg, units, views, labels, data, view, noise_sse, r_lim, r_cap,
+                           k0 + 1, k0, max_components, gain, min_visible, best_k, best_sse,
+                           best_p, rejected, pk, ssek, jk)
     # K = 1 from the region's moments
     mu_rr, mu_cc, mu_rc = units.mu_rr[i], units.mu_cc[i], units.mu_rc[i]
     r_bin, c_bin = units.row[i], units.col[i]
     area = units.area_px[i]
-    a0 = np.maximum(units.peak[i] - seg.level[view], 1e-6)
-    r_cap = 1.5 * r_lim[1] + 2.0
-    blur0 = np.full(len(i), 0.8)
     p1 = np.column_stack([r_bin, c_bin, np.sqrt(area / np.pi), blur0, a0, np.zeros(len(i))])
     p1, sse1 = fit_discs(rc, x, w, p1, 1, r_max_px=r_cap, npx=npx)
     # K = 2 (where one disc leaves more than the noise): from the pieces of a region cut
@@ -336,11 +370,22 @@ def _deblend_chunk(seg, units, views, labels, radii_mm, max_components, gain, no
     # the best model so far: K discs replace it when they lower its residual by ``gain``
     best_k = np.ones(len(i), dtype=np.int64)
     best_sse = sse1.copy()
-    rejected = np.zeros(len(i), dtype=np.int64)  # disc counts rejected in a row
-    best_p = {}
-    pk, ssek, jk = p2, sse2, j2
-    for k in range(2, max_components + 1):
-        if k > 2:
+    return _more_discs(seg, units, views, labels, data, view, noise_sse, r_lim, r_cap, 2, 2,
+                       max_components, gain, min_visible, best_k, best_sse, {}, rejected,
+                       p2, sse2, j2)
+
+
+def _more_discs(seg, units, views, labels, data, view, noise_sse, r_lim, r_cap, k_from,
+                k_fitted, max_components, gain, min_visible, best_k, best_sse, best_p,
+                rejected, pk, ssek, jk) -> pd.DataFrame | None:
+    """Disc counts ``k_from .. max_components`` after the best models so far (``best_*``;
+    ``pk, ssek, jk``: the fit of ``k_fitted`` discs of the regions ``jk``), and the discs
+    of the regions that hold two or more."""
+    rc, x, w, npx = data
+    mm_px = float(seg.mm_per_px)
+    i = labels - 1
+    for k in range(k_from, max_components + 1):
+        if k > k_fitted:
             # one more disc where the (k-1)-disc fit (accepted or not) leaves the most
             # signal unexplained, or the pieces of a region cut in k
             jk = np.flatnonzero((best_sse > noise_sse) & np.isfinite(ssek)

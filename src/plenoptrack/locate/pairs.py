@@ -30,6 +30,17 @@ The merged regions the discs came from are retired; the particle's other images 
 free again, for the adding of missing images (Table 15) to give them to whichever of the
 two they fit.
 
+A pair can also hide inside a group the deblending has already split: its two images
+are then one disc among the discs of each view's region, the particle is made of such
+discs in (nearly) every view, and it sits between the two spheres in depth, pulled
+towards the second one (0.6-0.8 dz off on the 29 MP benchmark frames at other seeds,
+with the second sphere missed). A particle at least :data:`PAIR_MIN_DISC_FRACTION` of
+whose images are discs is examined through them: each disc's region is fitted again
+with one disc more than the deblending gave it, starting from the deblending's discs
+(``deblend_regions(start=...)``); the old discs are matched to the new ones by nearest
+centres, and the new disc no old one took, with the one the particle's own disc took,
+are its two discs in that view. The rest is as above.
+
 References
 ----------
 .. [1] E. M. Hall, Development and uncertainty characterization of 3D particle location
@@ -39,6 +50,8 @@ References
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pandas as pd
 
@@ -47,8 +60,9 @@ from plenoptrack.locate.pool import NO_IMAGE, ParticlePool, Triangulated
 from plenoptrack.locate.segment import Segmentation
 from plenoptrack.locate.triangulate import FrameGeometry, triangulate
 
-__all__ = ["PAIR_FIRST_SPLITS", "PAIR_FIRST_VIEWS", "PAIR_GAIN", "PAIR_MIN_ECCENTRICITY",
-           "PAIR_MIN_DEPTH_DZ", "PAIR_MIN_POLAR", "PAIR_MIN_SEPARATION_PX",
+__all__ = ["PAIR_FIRST_DISC_VIEWS", "PAIR_FIRST_SPLITS", "PAIR_FIRST_VIEWS", "PAIR_GAIN",
+           "PAIR_MAX_DISCS", "PAIR_MIN_DEPTH_DZ", "PAIR_MIN_DISC_FRACTION",
+           "PAIR_MIN_ECCENTRICITY", "PAIR_MIN_POLAR", "PAIR_MIN_SEPARATION_PX",
            "PAIR_NOISE_FACTOR", "PAIR_STARTS", "split_pairs"]
 
 #: The images fitted: a normalised polar moment of inertia of at least this (1 for a
@@ -64,10 +78,20 @@ PAIR_GAIN = 0.95
 PAIR_NOISE_FACTOR = 2.0
 #: The least disc-like images of a candidate fitted first (by polar moment) ...
 PAIR_FIRST_VIEWS = 12
+#: ... or this many of the largest, for a particle examined through its discs (a fit
+#: of one disc more in a group costs more; on the 29 MP benchmark frames the pairs found
+#: yields, ghosts and sigma z are the same as with 12) ...
+PAIR_FIRST_DISC_VIEWS = 6
 #: ... its other images only when this many of those split. On the hexagonal 29 MP
 #: benchmark frame the particles split in the end had 5-12 such splits, 5 % of the
 #: others 3 or more; this halves the fits there.
 PAIR_FIRST_SPLITS = 3
+#: A particle is examined through its discs of the deblending when at least this
+#: fraction of its images are such discs (and fewer than ``min_views`` are whole regions
+#: that qualify) ...
+PAIR_MIN_DISC_FRACTION = 0.8
+#: ... in the units the deblending gave fewer discs than this.
+PAIR_MAX_DISCS = 5
 #: Initial separations in depth of the two points, depth resolutions ``dz``.
 PAIR_STARTS = (0.5, 1.0, 2.0)
 #: Most rounds of the assignment of disc centres to points and triangulation (it stops
@@ -115,36 +139,36 @@ def split_pairs(pool: ParticlePool, seg: Segmentation, views, frame: FrameGeomet
     """
     if pool.tri is None or not len(pool.members):
         return np.zeros(0, np.int64)
-    cand, unit, keep, polar = _candidates(pool, units, min_views)
+    cand, unit, keep, first_key, k_unit = _candidates(pool, units, min_views)
     if not len(cand):
         return np.zeros(0, np.int64)
+    n_v = pool.n_views
+    split_row = np.full(keep.shape, -1, dtype=np.int64)
+    found: list[pd.DataFrame] = []
+    n_rows = 0
 
-    def fit(sel: np.ndarray) -> pd.DataFrame:
-        d = deblend_regions(seg, views, np.unique(unit[sel]), radii_mm=radii_mm,
-                            max_components=2, gain=PAIR_GAIN,
-                            noise_factor=PAIR_NOISE_FACTOR, units=units)
-        return d[d["n_components"] == 2] if len(d) else d
+    def fit(sel: np.ndarray) -> None:
+        nonlocal n_rows
+        d, at = _fit_pairs(pool, seg, views, units, cand, unit, k_unit, sel, radii_mm)
+        if len(d):
+            ok = at >= 0
+            split_row[ok] = at[ok] + n_rows
+            found.append(d)
+            n_rows += len(d)
 
     # first the least disc-like images of each candidate; the others of the candidates
     # that split there
-    rank = np.argsort(-np.where(keep, polar, -np.inf), axis=1, kind="stable")
-    first = np.zeros_like(keep)
-    np.put_along_axis(first, rank[:, :PAIR_FIRST_VIEWS], True, axis=1)
-    first &= keep
-    discs = fit(first)
-    split = first & np.isin(unit, discs["region"].to_numpy(np.int64))
-    go = split.sum(axis=1) >= PAIR_FIRST_SPLITS
+    n_first = np.where((k_unit > 0).any(axis=1), PAIR_FIRST_DISC_VIEWS, PAIR_FIRST_VIEWS)
+    rank = np.argsort(-np.where(keep, first_key, -np.inf), axis=1, kind="stable")
+    first = keep & (np.argsort(rank, axis=1) < n_first[:, None])
+    fit(first)
+    go = (split_row >= 0).sum(axis=1) >= PAIR_FIRST_SPLITS
     rest = keep & ~first & go[:, None]
     if rest.any():
-        discs = pd.concat([discs, fit(rest)], ignore_index=True)
-    if not len(discs):
+        fit(rest)
+    if not found:
         return np.zeros(0, np.int64)
-    # the two discs of each split region are consecutive rows, sorted by its label
-    discs = discs.sort_values("region", kind="stable", ignore_index=True)
-    lab = discs["region"].to_numpy(np.int64)[0::2]
-    at = np.minimum(np.searchsorted(lab, unit), len(lab) - 1)
-    split_row = np.where(keep & (lab[at] == unit), 2 * at, -1)  # first disc of each view
-    n_v = pool.n_views
+    discs = pd.concat(found, ignore_index=True)
     enough = (split_row >= 0).sum(axis=1) >= min_views
     cand, split_row = cand[enough], split_row[enough]
     if not len(cand):
@@ -167,9 +191,11 @@ def split_pairs(pool: ParticlePool, seg: Segmentation, views, frame: FrameGeomet
 
 
 def _candidates(pool: ParticlePool, units: RegionUnits, min_views: int):
-    """Live particles with at least ``min_views`` images that are whole regions of their
-    own, not deblended and not disc-like; their units ``(C, V)``, which to fit and the
-    units' polar moments."""
+    """Live particles with at least ``min_views`` images that may hide a second sphere:
+    whole regions of their own that are not disc-like, or discs of the deblending (the
+    unit they came from is fitted again with one disc more). Their units ``(C, V)``,
+    which to fit, the key of the order they are fitted in (largest first) and the discs
+    the deblending gave each unit (0: a whole region)."""
     live = np.flatnonzero((pool.members >= 0).any(axis=1)
                           & np.isfinite(pool.tri.xyz).all(axis=1))
     m = pool.members[live]
@@ -181,10 +207,114 @@ def _candidates(pool: ParticlePool, units: RegionUnits, min_views: int):
     unit = units.parent[label - 1]
     i = unit - 1
     polar, ecc = (q[i] for q in units.shape())
-    keep = (used & ~deb[img] & (label == unit) & (units.n_pieces[i] == 1)
-            & (polar >= PAIR_MIN_POLAR) & (ecc >= PAIR_MIN_ECCENTRICITY))  # NaN: False
+    k_label = np.bincount(region[deb], minlength=len(units.parent) + 1)  # discs per unit
+    whole = (used & ~deb[img] & (label == unit) & (units.n_pieces[i] == 1)
+             & (polar >= PAIR_MIN_POLAR) & (ecc >= PAIR_MIN_ECCENTRICITY))  # NaN: False
+    disc = used & deb[img] & (k_label[unit] < PAIR_MAX_DISCS)
+    # a particle is examined through its whole regions where it has enough of them,
+    # otherwise through its discs
+    by_whole = whole.sum(axis=1) >= min_views
+    disc &= (disc.sum(axis=1) >= PAIR_MIN_DISC_FRACTION * used.sum(axis=1))[:, None]
+    keep = np.where(by_whole[:, None], whole, disc)
+    k_unit = np.where(keep & ~by_whole[:, None], k_label[unit], 0)
     sel = keep.sum(axis=1) >= min_views
-    return live[sel], unit[sel], keep[sel], polar[sel]
+    # which views first: the least disc-like regions; for discs the largest (where a
+    # second sphere's image sticks out of the first one's, their disc grows)
+    area = np.where(disc, pool.images["area_px"].to_numpy(float)[img], np.nan)
+    with np.errstate(invalid="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        grown = area / np.nanmedian(area, axis=1, keepdims=True)
+    first_key = np.where(by_whole[:, None], polar, grown)
+    return live[sel], unit[sel], keep[sel], first_key[sel], k_unit[sel]
+
+
+def _fit_pairs(pool: ParticlePool, seg: Segmentation, views, units: RegionUnits,
+               cand: np.ndarray, unit: np.ndarray, k_unit: np.ndarray, sel: np.ndarray,
+               radii_mm: tuple[float, float]) -> tuple[pd.DataFrame, np.ndarray]:
+    """Two discs in place of the candidate's image in each selected view.
+
+    A whole region is fitted with two discs; the unit of a deblended disc with one disc
+    more than the deblending gave it, and the candidate's two are the new disc left over
+    when the old discs are matched to the new ones (nearest centres) and the one its old
+    disc matched. Returns the discs (two consecutive rows per split) and, per
+    ``(candidate, view)``, the first of them (-1: not split)."""
+    at = np.full(sel.shape, -1, dtype=np.int64)
+    parts, n = [], 0
+    for k in np.unique(k_unit[sel]):
+        s = sel & (k_unit == k)
+        want = 2 if k == 0 else int(k) + 1
+        labels = np.unique(unit[s])
+        d = deblend_regions(seg, views, labels, radii_mm=radii_mm, max_components=want,
+                            gain=PAIR_GAIN, noise_factor=PAIR_NOISE_FACTOR, units=units,
+                            start=None if k == 0 else _old_discs(pool, seg, labels, int(k)))
+        if not len(d):
+            continue
+        d = d[d["n_components"] == want].sort_values("region", kind="stable",
+                                                     ignore_index=True)
+        if not len(d):
+            continue
+        lab = d["region"].to_numpy(np.int64)[0::want]
+        c_i, v_i = np.nonzero(s)
+        u = unit[c_i, v_i]
+        pos = np.minimum(np.searchsorted(lab, u), len(lab) - 1)
+        hit = lab[pos] == u
+        c_i, v_i, pos = c_i[hit], v_i[hit], pos[hit]
+        if not len(c_i):
+            continue
+        rc_new = d[["row", "col"]].to_numpy(float).reshape(-1, want, 2)[pos]  # (S, k+1, 2)
+        if k == 0:
+            pick = np.tile(np.arange(2), (len(c_i), 1))
+        else:
+            pick = _two_of(pool, cand[c_i], v_i, unit[c_i, v_i], rc_new, int(k))
+        rows = (pos * want)[:, None] + pick  # rows of ``d``
+        parts.append(d.iloc[rows.ravel()])
+        at[c_i, v_i] = n + 2 * np.arange(len(c_i))
+        n += 2 * len(c_i)
+    if not parts:
+        return pd.DataFrame(), at
+    return pd.concat(parts, ignore_index=True), at
+
+
+def _old_discs(pool: ParticlePool, seg: Segmentation, labels: np.ndarray,
+               k: int) -> np.ndarray:
+    """The ``k`` discs the deblending gave each unit of ``labels``: ``row, col, radius``
+    (view px) per disc, ``(len(labels), 3 k)``."""
+    im = pool.images
+    rows = np.flatnonzero(im["deblended"].to_numpy(bool)
+                          & np.isin(im["region"].to_numpy(np.int64), labels))
+    reg = im["region"].to_numpy(np.int64)[rows]
+    rows = rows[np.argsort(reg, kind="stable")]
+    q = np.column_stack([im["row"].to_numpy(float)[rows], im["col"].to_numpy(float)[rows],
+                         im["radius_mm"].to_numpy(float)[rows] / float(seg.mm_per_px)])
+    return q.reshape(len(labels), 3 * k)
+
+
+def _two_of(pool: ParticlePool, particles: np.ndarray, views: np.ndarray,
+            units: np.ndarray, rc_new: np.ndarray, k: int) -> np.ndarray:
+    """Which two of the ``k + 1`` new discs of each unit take the place of the particle's
+    old disc: the old discs of the unit are matched to the new ones by nearest centres
+    (an optimal assignment), and the particle gets the one its old disc matched and the
+    one no old disc did. ``(S, 2)`` indices into the new discs."""
+    from scipy.optimize import linear_sum_assignment
+
+    im = pool.images
+    deb = im["deblended"].to_numpy(bool)
+    rows = np.flatnonzero(deb)
+    reg = im["region"].to_numpy(np.int64)[rows]
+    order = np.argsort(reg, kind="stable")
+    rows, reg = rows[order], reg[order]
+    rc_old_all = im[["row", "col"]].to_numpy(float)
+    own = pool.members[particles, views]
+    out = np.zeros((len(particles), 2), dtype=np.int64)
+    lo = np.searchsorted(reg, units, side="left")
+    for j in range(len(particles)):
+        old = rows[lo[j]:lo[j] + k]
+        dist = np.linalg.norm(rc_old_all[old][:, None, :] - rc_new[j][None], axis=2)
+        r_i, c_i = linear_sum_assignment(dist)
+        mine = c_i[np.flatnonzero(old[r_i] == own[j])]
+        spare = np.setdiff1d(np.arange(k + 1), c_i)
+        out[j] = (mine[0] if len(mine) else spare[0]), spare[0]
+    return out
 
 
 def _two_means(frame: FrameGeometry, start: np.ndarray, a: np.ndarray, has: np.ndarray):
