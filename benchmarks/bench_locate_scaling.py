@@ -39,13 +39,17 @@ Usage::
     python benchmarks/bench_locate_scaling.py [--small] [--cases NAME ...] [--reps 2]
     python benchmarks/bench_locate_scaling.py --count [--small] [--cases NAME ...]
     python benchmarks/bench_locate_scaling.py --cases hex6600_n500_z13 --set max_rounds=2
+    python benchmarks/bench_locate_scaling.py --cases hex6600_n500_z13 --seeds 1 2 3 --reps 1
     python benchmarks/bench_locate_scaling.py --profile hex1600_n80_z13 [--top 30]
     python benchmarks/bench_locate_scaling.py --rigs-only   # make the rigs (~25 min once)
 
 ``--count`` makes one untimed call per case with the steps that repeat per round counted
 (calls of ``find_missing_images`` and ``triangulate``, the predictions and rows they
 handle, the particles ``drop_weak`` dissolves and of them those beyond the depth limits);
-``--set`` changes ``LocateParams`` fields (a what-if); ``--profile`` runs one case under
+``--set`` changes ``LocateParams`` fields (a what-if); ``--seeds`` runs every case at
+other draws of its spheres and noise (case names gain ``_s<seed>`` past seed 1: the
+accuracy targets must hold on more than the one frame the figures were tuned on);
+``--profile`` runs one case under
 cProfile and prints the functions of largest cumulative and own time (not saved).
 
 Run time (2 cores, quiet machine, frames cached, ``--reps 2``): ``--small`` about 40 s,
@@ -55,7 +59,8 @@ the complete run about 4 min (29 MP: 10-25 s per case and the warm-up); ``--coun
 a 1.7 MP one under a minute.
 
 Results: printed, and saved to ``benchmarks/results/locate_scaling.json`` by the complete
-run; ``--small`` adds ``_small``, ``--cases`` ``_cases`` and ``--set`` ``_set`` to the name;
+run; ``--small`` adds ``_small``, ``--cases`` ``_cases``, ``--seeds`` ``_seeds`` and ``--set``
+``_set`` to the name;
 ``--count`` saves to ``locate_scaling_counts[...].json``. The discussion is in
 ``docs/scaling.md``.
 """
@@ -70,7 +75,7 @@ import resource
 import sys
 import time
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -129,10 +134,16 @@ class Case:
     seed: int = 1
 
     @property
-    def name(self) -> str:
+    def base_name(self) -> str:
+        """The name without the seed."""
         d = "" if self.d_mm == (0.5, 1.2) else f"_d{self.d_mm[0]:g}-{self.d_mm[1]:g}"
         rig = self.rig[3:] if self.rig.startswith("rig") else self.rig
         return f"{rig}_n{self.n}_z{self.zmax_mm:g}{d}"
+
+    @property
+    def name(self) -> str:
+        """``base_name``, with ``_s<seed>`` for seeds other than 1."""
+        return self.base_name + ("" if self.seed == 1 else f"_s{self.seed}")
 
     @property
     def spec(self) -> RigSpec:
@@ -201,7 +212,7 @@ def frame_of(case: Case, cam) -> np.ndarray:
     """The case's frame, rendered once and cached as a TIFF."""
     from plenoptrack.simulate import SphereField, render
 
-    p = SCALING / f"{case.name}_seed{case.seed}.tif"
+    p = SCALING / f"{case.base_name}_seed{case.seed}.tif"
     if not p.exists():
         t = time.perf_counter()
         img = render(cam, SphereField(truth_of(case, cam)),
@@ -423,6 +434,9 @@ def main() -> None:
     ap.add_argument("--small", action="store_true", help="the 1.7 MP cases only")
     ap.add_argument("--cases", nargs="+", choices=sorted(ALL), help="these cases only")
     ap.add_argument("--reps", type=int, default=2, help="timed calls per case (fastest kept)")
+    ap.add_argument("--seeds", nargs="+", type=int, metavar="SEED",
+                    help="run every case at these seeds (spheres and noise re-drawn; saved "
+                         "as the variant _seeds)")
     ap.add_argument("--list", action="store_true", help="print the cases and exit")
     ap.add_argument("--rigs-only", action="store_true",
                     help="make (calibrate and cache) the rigs of the cases and exit")
@@ -446,6 +460,8 @@ def main() -> None:
         return
     cases = ([ALL[n] for n in a.cases] if a.cases else
              [ALL[a.profile]] if a.profile else SMALL if a.small else SMALL + LARGE)
+    if a.seeds:
+        cases = [replace(c, seed=s) for c in cases for s in a.seeds]
     retain_freed_memory()
     params = LocateParams(**{k: type(getattr(LocateParams(), k))(v) for k, v in
                              (kv.split("=", 1) for kv in a.set)})
@@ -555,7 +571,8 @@ def _save(rows: list[dict], rigs: dict, a, maxrss: float, probe: list[float]) ->
     out = save(
         "locate_scaling",
         variant=variant("small" if a.small and not a.cases else None,
-                        "cases" if a.cases else None, "set" if a.set else None),
+                        "cases" if a.cases else None, "seeds" if a.seeds else None,
+                        "set" if a.set else None),
         title="How the cost of locate grows with depth range, density and sphere size",
         script="benchmarks/bench_locate_scaling.py",
         tables=[table("Seconds per frame (background decoded once; decode + views + "
