@@ -55,6 +55,21 @@ def render_discs(shape, discs, blur_px=0.8, noise=0.01, seed=0) -> np.ndarray:
     return img + np.random.default_rng(seed).normal(0, noise, shape)
 
 
+def count_fits(monkeypatch) -> list[int]:
+    """The disc counts of every ``fit_discs`` call the deblending makes from now on."""
+    import plenoptrack.locate.deblend as deblend
+
+    counts: list[int] = []
+    fit = deblend.fit_discs
+
+    def counted(rc, x, w, p0, k, **kw):
+        counts.append(k)
+        return fit(rc, x, w, p0, k, **kw)
+
+    monkeypatch.setattr(deblend, "fit_discs", counted)
+    return counts
+
+
 def test_fit_discs_two_overlapping():
     """Two discs overlapping by 40 % of the sum of their radii: the fit recovers both
     centres to 0.1 px and radii to 0.15 px from a start 1 px off."""
@@ -132,7 +147,6 @@ def test_deblend_continues_from_given_discs(scene, monkeypatch):
     view's triple, the third is found again and all three sit at their true centres;
     started from their two discs, the pairs stay two. A start with as many discs as
     allowed is refused."""
-    import plenoptrack.locate.deblend as deblend
 
     views, truth = scene
     seg = segment_views(views, mm_per_px=MM_PER_PX, split_merged=True, radii_mm=(0.1, 1.0))
@@ -143,14 +157,7 @@ def test_deblend_continues_from_given_discs(scene, monkeypatch):
     assert sorted(set(n)) == [2, 3]
     disc = np.column_stack([full["row"], full["col"], full["radius_mm"] / MM_PER_PX])
     start = np.stack([disc[f:f + 2].ravel() for f in first])  # two discs of each
-    counts = []
-    fit = deblend.fit_discs
-
-    def counted(rc, x, w, p0, k, **kw):
-        counts.append(k)
-        return fit(rc, x, w, p0, k, **kw)
-
-    monkeypatch.setattr(deblend, "fit_discs", counted)
+    counts = count_fits(monkeypatch)
     out = deblend_regions(seg, views, labels, radii_mm=(0.1, 1.0), max_components=3,
                           start=start)
     assert set(counts) == {2, 3}
@@ -179,7 +186,6 @@ def test_deblend_stops_when_disc_counts_keep_failing(monkeypatch):
     """Squares, which no union of discs fits to the noise: after two and three discs,
     four are tried (three rejected), then no more (three and four rejected in a row),
     and no square is split."""
-    import plenoptrack.locate.deblend as deblend
 
     img = np.ones((120, 160))
     for k in range(6):
@@ -188,14 +194,7 @@ def test_deblend_stops_when_disc_counts_keep_failing(monkeypatch):
     img = gaussian_filter(img, 0.8) + np.random.default_rng(0).normal(0, 0.005, img.shape)
     views = FakeViews(img[None])
     seg = segment_views(views, mm_per_px=MM_PER_PX, radii_mm=(0.1, 1.0))
-    tried = []
-    fit = deblend.fit_discs
-
-    def counting(rc, x, w, p0, k, **kw):
-        tried.append(k)
-        return fit(rc, x, w, p0, k, **kw)
-
-    monkeypatch.setattr(deblend, "fit_discs", counting)
+    tried = count_fits(monkeypatch)
     labels = np.arange(1, len(seg.regions) + 1)
     out = deblend_regions(seg, views, labels, radii_mm=(0.1, 1.0), max_components=6)
     assert len(labels) == 6 and len(out) == 0

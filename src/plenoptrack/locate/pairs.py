@@ -244,9 +244,16 @@ def _fit_pairs(pool: ParticlePool, seg: Segmentation, views, units: RegionUnits,
         s = sel & (k_unit == k)
         want = 2 if k == 0 else int(k) + 1
         labels = np.unique(unit[s])
+        old = None if k == 0 else _unit_discs(pool, labels, int(k))
+        start = None
+        if old is not None:
+            im = pool.images
+            start = np.stack([im["row"].to_numpy(float)[old], im["col"].to_numpy(float)[old],
+                              im["radius_mm"].to_numpy(float)[old] / float(seg.mm_per_px)],
+                             axis=2).reshape(len(labels), 3 * int(k))
         d = deblend_regions(seg, views, labels, radii_mm=radii_mm, max_components=want,
                             gain=PAIR_GAIN, noise_factor=PAIR_NOISE_FACTOR, units=units,
-                            start=None if k == 0 else _old_discs(pool, seg, labels, int(k)))
+                            start=start)
         if not len(d):
             continue
         d = d[d["n_components"] == want].sort_values("region", kind="stable",
@@ -258,14 +265,17 @@ def _fit_pairs(pool: ParticlePool, seg: Segmentation, views, units: RegionUnits,
         u = unit[c_i, v_i]
         pos = np.minimum(np.searchsorted(lab, u), len(lab) - 1)
         hit = lab[pos] == u
-        c_i, v_i, pos = c_i[hit], v_i[hit], pos[hit]
-        if not len(c_i):
-            continue
+        c_i, v_i, pos, u = c_i[hit], v_i[hit], pos[hit], u[hit]
         rc_new = d[["row", "col"]].to_numpy(float).reshape(-1, want, 2)[pos]  # (S, k+1, 2)
-        if k == 0:
+        if old is None:
             pick = np.tile(np.arange(2), (len(c_i), 1))
         else:
-            pick = _two_of(pool, cand[c_i], v_i, unit[c_i, v_i], rc_new, int(k))
+            pick = _two_of(pool, pool.members[cand[c_i], v_i],
+                           old[np.searchsorted(labels, u)], rc_new)
+            ok = pick[:, 0] >= 0
+            c_i, v_i, pos, pick = c_i[ok], v_i[ok], pos[ok], pick[ok]
+        if not len(c_i):
+            continue
         rows = (pos * want)[:, None] + pick  # rows of ``d``
         parts.append(d.iloc[rows.ravel()])
         at[c_i, v_i] = n + 2 * np.arange(len(c_i))
@@ -275,45 +285,32 @@ def _fit_pairs(pool: ParticlePool, seg: Segmentation, views, units: RegionUnits,
     return pd.concat(parts, ignore_index=True), at
 
 
-def _old_discs(pool: ParticlePool, seg: Segmentation, labels: np.ndarray,
-               k: int) -> np.ndarray:
-    """The ``k`` discs the deblending gave each unit of ``labels``: ``row, col, radius``
-    (view px) per disc, ``(len(labels), 3 k)``."""
-    im = pool.images
-    rows = np.flatnonzero(im["deblended"].to_numpy(bool)
-                          & np.isin(im["region"].to_numpy(np.int64), labels))
-    reg = im["region"].to_numpy(np.int64)[rows]
-    rows = rows[np.argsort(reg, kind="stable")]
-    q = np.column_stack([im["row"].to_numpy(float)[rows], im["col"].to_numpy(float)[rows],
-                         im["radius_mm"].to_numpy(float)[rows] / float(seg.mm_per_px)])
-    return q.reshape(len(labels), 3 * k)
+def _unit_discs(pool: ParticlePool, labels: np.ndarray, k: int) -> np.ndarray:
+    """The pool's rows of the ``k`` discs the deblending gave each unit of ``labels``
+    (sorted), ``(len(labels), k)``."""
+    region = pool.images["region"].to_numpy(np.int64)
+    rows = np.flatnonzero(pool.images["deblended"].to_numpy(bool) & np.isin(region, labels))
+    return rows[np.argsort(region[rows], kind="stable")].reshape(len(labels), k)
 
 
-def _two_of(pool: ParticlePool, particles: np.ndarray, views: np.ndarray,
-            units: np.ndarray, rc_new: np.ndarray, k: int) -> np.ndarray:
-    """Which two of the ``k + 1`` new discs of each unit take the place of the particle's
-    old disc: the old discs of the unit are matched to the new ones by nearest centres
-    (an optimal assignment), and the particle gets the one its old disc matched and the
-    one no old disc did. ``(S, 2)`` indices into the new discs."""
+def _two_of(pool: ParticlePool, own: np.ndarray, old: np.ndarray,
+            rc_new: np.ndarray) -> np.ndarray:
+    """Which two of the ``k + 1`` new discs of each unit take the place of a particle's
+    old disc (pool row ``own``; ``old``: the unit's ``k`` old discs): the old discs are
+    matched to the new ones by nearest centres (an optimal assignment), and the particle
+    gets the one its old disc matched and the one no old disc did. ``(S, 2)`` indices
+    into the new discs; -1 where the particle's disc is not among the old ones."""
     from scipy.optimize import linear_sum_assignment
 
-    im = pool.images
-    deb = im["deblended"].to_numpy(bool)
-    rows = np.flatnonzero(deb)
-    reg = im["region"].to_numpy(np.int64)[rows]
-    order = np.argsort(reg, kind="stable")
-    rows, reg = rows[order], reg[order]
-    rc_old_all = im[["row", "col"]].to_numpy(float)
-    own = pool.members[particles, views]
-    out = np.zeros((len(particles), 2), dtype=np.int64)
-    lo = np.searchsorted(reg, units, side="left")
-    for j in range(len(particles)):
-        old = rows[lo[j]:lo[j] + k]
-        dist = np.linalg.norm(rc_old_all[old][:, None, :] - rc_new[j][None], axis=2)
-        r_i, c_i = linear_sum_assignment(dist)
-        mine = c_i[np.flatnonzero(old[r_i] == own[j])]
-        spare = np.setdiff1d(np.arange(k + 1), c_i)
-        out[j] = (mine[0] if len(mine) else spare[0]), spare[0]
+    rc_old = pool.images[["row", "col"]].to_numpy(float)[old]  # (S, k, 2)
+    dist = np.linalg.norm(rc_old[:, :, None, :] - rc_new[:, None, :, :], axis=3)
+    k = old.shape[1]
+    out = np.full((len(own), 2), -1, dtype=np.int64)
+    for j in range(len(own)):
+        r_i, c_i = linear_sum_assignment(dist[j])
+        mine = c_i[old[j, r_i] == own[j]]
+        if len(mine):
+            out[j] = mine[0], np.setdiff1d(np.arange(k + 1), c_i)[0]
     return out
 
 
