@@ -24,7 +24,7 @@ from plenoptrack.locate.params import HELP, LocateParams
 
 #: LocateParams fields with no option (tuned constants of the pipeline's rules)
 NO_OPTION = {"add_radius_px", "max_rounds", "add_rms_factor", "depth_margin",
-             "min_deblended_fraction", "inconsistent_factor", "inconsistent_floor_px",
+             "min_deblended_fraction", "inconsistent_factor", "inconsistent_floor_pitch",
              "ghost_fraction", "ghost_deblended_fraction", "duplicate_fraction",
              "duplicate_floor_px", "duplicate_rms_factor"}
 #: locate options that set no LocateParams field (inputs, outputs, the method)

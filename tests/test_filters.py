@@ -39,8 +39,8 @@ class ToyModel:
         return 0.5 * xyz[:, :2] + 0.01 * xyz[:, 2:3] * uv
 
 
-FRAME = FrameGeometry(model=ToyModel(), uv_views=UV, step_mm=0.01, z_lo_mm=-5.0,
-                      z_hi_mm=5.0, dz_mm=0.1)
+FRAME = FrameGeometry(model=ToyModel(), uv_views=UV, step_mm=0.01, pitch_mm=0.02,
+                      z_lo_mm=-5.0, z_hi_mm=5.0, dz_mm=0.1)
 
 
 @dataclass
@@ -171,7 +171,7 @@ def test_drop_inconsistent_reprojection():
                      P((5.0, 0.0, 1.0), rms=0.01))
 
     def run(p, **kw):
-        args = {"factor": D.inconsistent_factor, "floor_px": D.inconsistent_floor_px} | kw
+        args = {"factor": D.inconsistent_factor, "floor_pitch": D.inconsistent_floor_pitch} | kw
         return filters.drop_inconsistent(p, FRAME, **args)
 
     p = pool()
@@ -180,8 +180,10 @@ def test_drop_inconsistent_reprojection():
     assert _states(p, 4, m) == {Owner.FREE}
     p = pool()  # 8 times the median is accepted with factor 12
     assert run(p, factor=12.0) == 0 and _alive(p) == [0, 1, 2, 3, 4]
-    p = pool()  # ... and below the floor (2 view px = 0.02 mm)
-    assert run(p, floor_px=2.0) == 0 and _alive(p) == [0, 1, 2, 3, 4]
+    # ... and below the floor, in microlens pitches: 0.75 pitch = 0.015 mm (0.75 view px
+    # would be 0.0075 mm, below the particle's 0.01 mm)
+    p = pool()
+    assert run(p, floor_pitch=0.75) == 0 and _alive(p) == [0, 1, 2, 3, 4]
     p = pool()
     assert run(p, factor=math.inf) == 0
 
@@ -392,7 +394,8 @@ def test_additions_that_make_a_particle_inconsistent_are_taken_back():
         free = pool.free.copy()
         rule = AddRule(radius_mm=0.05, rms_factor=0.0,
                        **({"inconsistent_factor": D.inconsistent_factor,
-                           "inconsistent_floor_mm": D.inconsistent_floor_px * FRAME.step_mm}
+                           "inconsistent_floor_mm": D.inconsistent_floor_pitch
+                                                    * FRAME.pitch_mm}
                           if guarded else {}))
         added = triangulate.attach_free(pool, frame, rule, min_views=3)
         if guarded:
@@ -436,7 +439,7 @@ def test_particles_triangulated_again_by_the_release_are_tested_again(monkeypatc
     ("ghost_fraction", 1.5), ("ghost_fraction", math.nan), ("ghost_deblended_fraction", -0.1),
     ("duplicate_fraction", -1.0), ("duplicate_floor_px", math.inf),
     ("duplicate_rms_factor", 0.5), ("inconsistent_factor", 0.0),
-    ("inconsistent_floor_px", -0.25), ("depth_margin", -0.01),
+    ("inconsistent_floor_pitch", -0.25), ("depth_margin", -0.01),
     ("min_deblended_fraction", 2.0), ("add_rms_factor", -6.0), ("add_radius_px", math.nan),
     ("max_rounds", 0), ("restrict_shape", (-1.0, math.inf)),
 ])

@@ -117,10 +117,10 @@ def drop_fragments(pool: ParticlePool, rows: np.ndarray, *, min_fraction: float
 
 
 def drop_inconsistent(pool: ParticlePool, frame: FrameGeometry, *, factor: float,
-                      floor_px: float) -> int:
+                      floor_pitch: float) -> int:
     """Dissolve particles whose images are not those of one point: a reprojection RMS
     above ``factor`` times the median RMS of the frame's particles, and above
-    ``floor_px`` view pixels.
+    ``floor_pitch`` microlens pitches.
 
     The rejection of Table 14 is relative to a particle's own residual scale, so a set of
     images that are uniformly inconsistent (pieces of different particles combined) is
@@ -136,18 +136,18 @@ def drop_inconsistent(pool: ParticlePool, frame: FrameGeometry, *, factor: float
     pool : ParticlePool
         Live particles (images and a finite RMS) are tested, when there are at least 3.
     frame : FrameGeometry
-        ``step_mm``, the view pixel.
+        ``pitch_mm``, the microlens pitch.
     factor : float
         ``LocateParams.inconsistent_factor`` (inf: none dissolved).
-    floor_px : float
-        ``LocateParams.inconsistent_floor_px``.
+    floor_pitch : float
+        ``LocateParams.inconsistent_floor_pitch``.
 
     Returns
     -------
     int
         The number dissolved.
     """
-    limit = inconsistency_limit(pool, factor=factor, floor_mm=floor_px * frame.step_mm)
+    limit = inconsistency_limit(pool, factor=factor, floor_mm=floor_pitch * frame.pitch_mm)
     if not np.isfinite(limit):
         return 0
     live = np.flatnonzero((pool.members >= 0).any(axis=1) & np.isfinite(pool.tri.rms))

@@ -117,10 +117,15 @@ class LocateParams:
     min_deblended_fraction : float
         In the rounds after deblending, the least fraction of a new particle's images that
         must be deblended disc centres (:func:`plenoptrack.locate.filters.drop_fragments`).
-    inconsistent_factor, inconsistent_floor_px : float
+    inconsistent_factor, inconsistent_floor_pitch : float
         A particle whose reprojection RMS exceeds ``inconsistent_factor`` times the frame's
-        median RMS, and ``inconsistent_floor_px`` view pixels, is dissolved: its images
-        are not those of one point (:func:`plenoptrack.locate.filters.drop_inconsistent`).
+        median RMS, and ``inconsistent_floor_pitch`` microlens pitches (in the microlens
+        plane), is dissolved: its images are not those of one point
+        (:func:`plenoptrack.locate.filters.drop_inconsistent`). The floor is in pitches,
+        not view pixels, so that it is the same on hexagonal and rectangular arrays
+        (whose default view pixels are half a pitch and a whole one): 0.125 pitch is the
+        0.25 view px it was on hexagonal rigs; at 0.25 view px a rectangular rig kept
+        mixed particles 0.4-2.2 dz off (``docs/scaling.md``, sixth pass).
     ghost_fraction : float
         A particle with more than this fraction of its images within the predicted images
         of more confident particles is a virtual particle of merged images, and dissolved
@@ -192,8 +197,8 @@ class LocateParams:
         0.5, "Least fraction of deblended images of a particle found after deblending.")
     inconsistent_factor: float = _param(
         6.0, "Largest reprojection RMS, times the frame's median RMS.")
-    inconsistent_floor_px: float = _param(
-        0.25, "Reprojection RMS always accepted, view px.")
+    inconsistent_floor_pitch: float = _param(
+        0.125, "Reprojection RMS always accepted, microlens pitches.")
     ghost_fraction: float = _param(
         0.8, "Largest fraction of a particle's images lying in other particles' images.")
     ghost_deblended_fraction: float = _param(
@@ -245,7 +250,7 @@ class LocateParams:
         if not (ra >= 0 and re >= 0):
             raise ParameterError("restrict_shape", f"must be >= 0, got {self.restrict_shape}")
         for name in ("add_radius_px", "add_rms_factor", "depth_margin",
-                     "inconsistent_floor_px", "ghost_deblended_fraction",
+                     "inconsistent_floor_pitch", "ghost_deblended_fraction",
                      "duplicate_fraction", "duplicate_floor_px"):
             val = getattr(self, name)
             if not (math.isfinite(val) and val >= 0):

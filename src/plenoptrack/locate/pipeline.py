@@ -378,14 +378,15 @@ def locate_views(views: Views, model: LightFieldModel, *,
         alphas = np.unique(alphas)
     pool = ParticlePool(images, views.n_views)
     frame = FrameGeometry(model=model, uv_views=views.uv_mm, step_mm=views.step_mm,
+                          pitch_mm=views.step_mm * views.grid.pitch_px / views.step_px,
                           z_lo_mm=z_lo, z_hi_mm=z_hi, dz_mm=cam.resolution().dz_mm)
     setup = _Setup(params=params, frame=frame, alphas=alphas,
                    aperture_mm=params.focal_length_mm / params.f_number,
                    add=AddRule(radius_mm=params.add_radius_px * views.step_mm,
                                rms_factor=params.add_rms_factor,
                                inconsistent_factor=params.inconsistent_factor,
-                               inconsistent_floor_mm=params.inconsistent_floor_px
-                               * views.step_mm))
+                               inconsistent_floor_mm=params.inconsistent_floor_pitch
+                               * frame.pitch_mm))
     _rounds(pool, setup, info)
     if params.deblend and len(pool.members):
         td = time.perf_counter()
@@ -553,7 +554,7 @@ def _reject(pool: ParticlePool, setup: _Setup, info: LocateInfo) -> None:
 
     def drop_inconsistent() -> int:
         return filters.drop_inconsistent(pool, frame, factor=params.inconsistent_factor,
-                                         floor_px=params.inconsistent_floor_px)
+                                         floor_pitch=params.inconsistent_floor_pitch)
 
     info.n_inconsistent_removed = drop_inconsistent()
     # virtual particles of merged images first: a duplicate pair may be one of them and

@@ -44,6 +44,9 @@ class FrameGeometry:
         ``(u, v)`` of each view, main-lens plane mm.
     step_mm : float
         View pixel pitch in the microlens plane, mm.
+    pitch_mm : float
+        Microlens pitch in the microlens plane, mm (one view pixel on a rectangular
+        array, two on a hexagonal one, at the default steps).
     z_lo_mm, z_hi_mm : float
         Depth limits of the search, target frame, mm.
     dz_mm : float
@@ -53,6 +56,7 @@ class FrameGeometry:
     model: LightFieldModel
     uv_views: np.ndarray
     step_mm: float
+    pitch_mm: float
     z_lo_mm: float
     z_hi_mm: float
     dz_mm: float
@@ -143,7 +147,7 @@ class AddRule:
     rms_factor: float
     #: A particle that the additions of one pass leave inconsistent
     #: (:func:`inconsistency_limit` with these: ``LocateParams.inconsistent_factor``,
-    #: ``inconsistent_floor_px`` in mm), where it was not before, gets them taken back
+    #: ``inconsistent_floor_pitch`` in mm), where it was not before, gets them taken back
     #: (:func:`attach_free`); the defaults take nothing back.
     inconsistent_factor: float = np.inf
     inconsistent_floor_mm: float = 0.0
