@@ -230,6 +230,11 @@ class Views(ViewGeometry):
         return self.step_px * self._mm_per_px()
 
     @property
+    def pitch_mm(self) -> float:
+        """Microlens pitch on the microlens plane, mm (the grid's measured pitch)."""
+        return self.grid.pitch_px * self._mm_per_px()
+
+    @property
     def st0_mm(self) -> np.ndarray:
         """``(s0, t0)``: microlens-plane position of view pixel (0, 0), mm."""
         g = grid_with_camera(self.grid, self.camera)

@@ -327,7 +327,6 @@ def _deblend_chunk(seg, units, views, labels, radii_mm, max_components, gain, no
     a0 = np.maximum(units.peak[i] - seg.level[view], 1e-6)
     r_cap = 1.5 * r_lim[1] + 2.0
     blur0 = np.full(len(i), 0.8)
-    rejected = np.zeros(len(i), dtype=np.int64)  # disc counts rejected in a row
     if start is not None:
         # the given discs, refined, are the best model so far; counts above are tried
         given, sp = start
@@ -342,11 +341,9 @@ def _deblend_chunk(seg, units, views, labels, radii_mm, max_components, gain, no
         pk, ssek = fit_discs(rc, x, w, p0, k0, r_max_px=r_cap, npx=npx)
         best_k = np.full(len(i), k0, dtype=np.int64)
         best_sse = ssek.copy()
-        best_p = {k0: pk}
-        jk = np.arange(len(i))
         return _more_discs(seg, units, views, labels, data, view, noise_sse, r_lim, r_cap,
                            k0 + 1, k0, max_components, gain, min_visible, best_k, best_sse,
-                           best_p, rejected, pk, ssek, jk)
+                           {k0: pk}, pk, ssek, np.arange(len(i)))
     # K = 1 from the region's moments
     mu_rr, mu_cc, mu_rc = units.mu_rr[i], units.mu_cc[i], units.mu_rc[i]
     r_bin, c_bin = units.row[i], units.col[i]
@@ -371,19 +368,19 @@ def _deblend_chunk(seg, units, views, labels, radii_mm, max_components, gain, no
     best_k = np.ones(len(i), dtype=np.int64)
     best_sse = sse1.copy()
     return _more_discs(seg, units, views, labels, data, view, noise_sse, r_lim, r_cap, 2, 2,
-                       max_components, gain, min_visible, best_k, best_sse, {}, rejected,
-                       p2, sse2, j2)
+                       max_components, gain, min_visible, best_k, best_sse, {}, p2, sse2, j2)
 
 
 def _more_discs(seg, units, views, labels, data, view, noise_sse, r_lim, r_cap, k_from,
                 k_fitted, max_components, gain, min_visible, best_k, best_sse, best_p,
-                rejected, pk, ssek, jk) -> pd.DataFrame | None:
+                pk, ssek, jk) -> pd.DataFrame | None:
     """Disc counts ``k_from .. max_components`` after the best models so far (``best_*``;
     ``pk, ssek, jk``: the fit of ``k_fitted`` discs of the regions ``jk``), and the discs
     of the regions that hold two or more."""
     rc, x, w, npx = data
     mm_px = float(seg.mm_per_px)
     i = labels - 1
+    rejected = np.zeros(len(i), dtype=np.int64)  # disc counts rejected in a row
     for k in range(k_from, max_components + 1):
         if k > k_fitted:
             # one more disc where the (k-1)-disc fit (accepted or not) leaves the most

@@ -210,13 +210,14 @@ def _candidates(pool: ParticlePool, units: RegionUnits, min_views: int):
     k_label = np.bincount(region[deb], minlength=len(units.parent) + 1)  # discs per unit
     whole = (used & ~deb[img] & (label == unit) & (units.n_pieces[i] == 1)
              & (polar >= PAIR_MIN_POLAR) & (ecc >= PAIR_MIN_ECCENTRICITY))  # NaN: False
-    disc = used & deb[img] & (k_label[unit] < PAIR_MAX_DISCS)
+    k_disc = k_label[unit]
+    disc = used & deb[img] & (k_disc < PAIR_MAX_DISCS)
     # a particle is examined through its whole regions where it has enough of them,
     # otherwise through its discs
     by_whole = whole.sum(axis=1) >= min_views
     disc &= (disc.sum(axis=1) >= PAIR_MIN_DISC_FRACTION * used.sum(axis=1))[:, None]
     keep = np.where(by_whole[:, None], whole, disc)
-    k_unit = np.where(keep & ~by_whole[:, None], k_label[unit], 0)
+    k_unit = np.where(keep & ~by_whole[:, None], k_disc, 0)
     sel = keep.sum(axis=1) >= min_views
     # which views first: the least disc-like regions; for discs the largest (where a
     # second sphere's image sticks out of the first one's, their disc grows)

@@ -378,7 +378,7 @@ def locate_views(views: Views, model: LightFieldModel, *,
         alphas = np.unique(alphas)
     pool = ParticlePool(images, views.n_views)
     frame = FrameGeometry(model=model, uv_views=views.uv_mm, step_mm=views.step_mm,
-                          pitch_mm=views.step_mm * views.grid.pitch_px / views.step_px,
+                          pitch_mm=views.pitch_mm,
                           z_lo_mm=z_lo, z_hi_mm=z_hi, dz_mm=cam.resolution().dz_mm)
     setup = _Setup(params=params, frame=frame, alphas=alphas,
                    aperture_mm=params.focal_length_mm / params.f_number,
